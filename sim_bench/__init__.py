@@ -1,0 +1,1 @@
+"""tval bench: the vehicle, road, driver and sensors that stand in for the car."""

@@ -1,0 +1,120 @@
+"""Files a bench run writes: ``timeseries.npz``, ``summary.json`` and PNG plots.
+
+Other tools read these, so the names are a public interface. ``timeseries.npz`` holds at
+least the 1-D arrays ``t_s``, ``speed_m_s``, ``speed_ref_m_s``, ``accel_m_s2``,
+``accel_request_m_s2``, ``peak_mu`` (the true D under the car), ``mu_front``, ``mu_rear``
+(true friction used, axle means), ``power_w`` (mechanical power at the wheels, without
+regeneration) and ``power_regen_w`` (with it), plus per-wheel (n, 4) arrays in the order
+FL, FR, RL, RR and the sensor samples. ``summary.json`` holds at least ``wall_s``,
+``sim_s``, ``speed_error_max_kmh``, ``mean_power_kw`` and ``mean_power_regen_kw``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import numpy.typing as npt  # noqa: E402
+
+from sim_bench.runner import KMH_PER_M_S, RunResult  # noqa: E402
+
+PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
+
+
+def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path]:
+    """Write a run's files into ``out_dir`` (created if needed); return their paths."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [out_dir / "timeseries.npz", out_dir / "summary.json"]
+    np.savez_compressed(written[0], **result.timeseries)  # type: ignore[arg-type]
+    written[1].write_text(json.dumps(result.summary, indent=2, sort_keys=True) + "\n", "utf-8")
+    if plots:
+        written += write_plots(result.timeseries, out_dir)
+    return written
+
+
+def write_plots(ts: dict[str, npt.NDArray[Any]], out_dir: Path) -> list[Path]:
+    """PNG plots: speed vs reference, acceleration, slips, tyre forces, surface, power."""
+    t = ts["t_s"]
+    paths: list[Path] = []
+
+    def save(fig: Any, name: str) -> None:
+        fig.tight_layout()
+        path = out_dir / f"{name}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        paths.append(path)
+
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax[0].plot(t, ts["speed_ref_m_s"] * KMH_PER_M_S, "k--", lw=1, label="reference")
+    ax[0].plot(t, ts["speed_m_s"] * KMH_PER_M_S, lw=1, label="vehicle")
+    ax[0].set_ylabel("speed (km/h)")
+    ax[0].legend()
+    ax[1].plot(t, (ts["speed_m_s"] - ts["speed_ref_m_s"]) * KMH_PER_M_S, lw=0.8)
+    ax[1].axhline(2.0, color="r", lw=0.8, ls=":")
+    ax[1].axhline(-2.0, color="r", lw=0.8, ls=":")
+    ax[1].set_ylabel("error (km/h)")
+    ax[1].set_xlabel("time (s)")
+    save(fig, "speed")
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    ax.plot(t, ts["accel_request_m_s2"], lw=0.8, label="driver request")
+    ax.plot(t, ts["accel_m_s2"], lw=0.8, alpha=0.8, label="vehicle")
+    ax.set_ylabel("acceleration (m/s$^2$)")
+    ax.set_xlabel("time (s)")
+    ax.legend()
+    save(fig, "acceleration")
+
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for j, name in enumerate(("FL", "FR", "RL", "RR")):
+        ax.plot(t, ts["slip"][:, j], lw=0.7, label=name)
+    ax.set_ylabel("slip ratio (-)")
+    ax.set_xlabel("time (s)")
+    ax.legend(ncol=4)
+    save(fig, "slip")
+
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    fx, fz = ts["fx_n"], ts["fz_n"]
+    ax[0].plot(t, fx[:, :2].sum(axis=1), lw=0.8, label="front axle")
+    ax[0].plot(t, fx[:, 2:].sum(axis=1), lw=0.8, label="rear axle")
+    ax[0].plot(t, ts["peak_mu"] * fz[:, :2].sum(axis=1), "k:", lw=0.8, label="front max D Fz")
+    ax[0].plot(t, -ts["peak_mu"] * fz[:, :2].sum(axis=1), "k:", lw=0.8)
+    ax[0].set_ylabel("longitudinal force (N)")
+    ax[0].legend(ncol=3)
+    ax[1].plot(t, fz[:, :2].sum(axis=1), lw=0.8, label="front axle")
+    ax[1].plot(t, fz[:, 2:].sum(axis=1), lw=0.8, label="rear axle")
+    ax[1].set_ylabel("normal load (N)")
+    ax[1].set_xlabel("time (s)")
+    ax[1].legend()
+    save(fig, "tyre_forces")
+
+    fig, ax = plt.subplots(figsize=(10, 3.5))
+    ax.step(t, ts["peak_mu"], where="post", label="peak friction D (truth)")
+    ax.plot(t, ts["mu_front"], lw=0.6, label="front mu used")
+    ax.plot(t, ts["mu_rear"], lw=0.6, label="rear mu used")
+    ax2 = ax.twinx()
+    ax2.step(t, ts["rain_sensor"], where="post", color="grey", lw=0.8, ls="--")
+    ax2.set_yticks(range(len(ts["rain_sensor_states"])), [str(s) for s in ts["rain_sensor_states"]])
+    ax2.set_ylabel("rain/light sensor")
+    ax.set_ylabel("friction (-)")
+    ax.set_xlabel("time (s)")
+    ax.legend(loc="upper right", fontsize="small")
+    save(fig, "surface")
+
+    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+    ax[0].plot(t, ts["power_w"] / 1e3, lw=0.8, label="without regeneration")
+    ax[0].plot(t, ts["power_regen_w"] / 1e3, lw=0.8, label="with regeneration")
+    ax[0].set_ylabel("power (kW)")
+    ax[0].legend()
+    ax[1].plot(t, ts["energy_j"] / 3.6e6, lw=1, label="without regeneration")
+    ax[1].plot(t, ts["energy_regen_j"] / 3.6e6, lw=1, label="with regeneration")
+    ax[1].set_ylabel("energy (kWh)")
+    ax[1].set_xlabel("time (s)")
+    ax[1].legend()
+    save(fig, "power")
+    return paths

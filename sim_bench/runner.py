@@ -1,0 +1,207 @@
+"""Offline bench run: plant, road, driver and sensors in lock-step, with no ECU in the loop.
+
+With ``--ecu none`` the driver's wheel torques go straight to the plant. Time is an
+integer nanosecond counter advanced by a fixed tick (the greatest common divisor of the
+driver period and the sensor periods); the plant integrates each tick in sub-steps.
+Everything random comes from generators spawned from the scenario's seed, one per
+sensor, so the same scenario and seed give identical arrays, and another seed changes
+the sensor noise only (the driver perceives the true motion).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+from tqdm import tqdm
+
+from sim_bench.driver import PIDriver, driver_wheel_torques
+from sim_bench.energy import cumulative_energy_j, total_power_w, wheel_power_w
+from sim_bench.plant import DEFAULT_SUBSTEP_NS, VehiclePlant
+from sim_bench.scenario import Scenario
+from sim_bench.sensors import NS_PER_S, SensorModel
+from sim_bench.surfaces import RAIN_SENSOR_STATES
+
+FloatArray = npt.NDArray[np.float64]
+
+#: Period of the driver model (ns): the ECU's default base period, 10 ms.
+DRIVER_PERIOD_NS = 10_000_000
+KMH_PER_M_S = 3.6
+
+
+@dataclass(frozen=True, slots=True)
+class RunResult:
+    """Recorded arrays (one row per tick, at the tick's end) and the summary figures."""
+
+    timeseries: dict[str, npt.NDArray[Any]]
+    summary: dict[str, Any]
+
+
+def make_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent generators for the GNSS and wheel-speed sensors, from one seed."""
+    gnss, wheels = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(gnss), np.random.default_rng(wheels)
+
+
+def run_offline(
+    scenario: Scenario, substep_ns: int = DEFAULT_SUBSTEP_NS, progress: bool = False
+) -> RunResult:
+    """Run a scenario with the driver's torques applied directly (``--ecu none``).
+
+    Parameters
+    ----------
+    scenario
+        The checked scenario.
+    substep_ns
+        Plant integration step (ns).
+    progress
+        Show a progress bar (on a terminal).
+
+    Returns
+    -------
+    RunResult
+        Time series and summary (see :mod:`sim_bench.report` for the file layout).
+    """
+    wall0 = time.perf_counter()
+    vehicle = scenario.vehicle
+    plant = VehiclePlant(vehicle, substep_ns)
+    sensors = SensorModel(scenario.sensors, *make_rngs(scenario.seed))
+    tick_ns = math.gcd(DRIVER_PERIOD_NS, sensors.gnss_period_ns, sensors.wheel_period_ns)
+    if tick_ns % substep_ns:
+        raise ValueError(
+            f"bench tick {tick_ns} ns (from the driver and sensor periods) is not a multiple "
+            f"of the plant step {substep_ns} ns"
+        )
+    n = scenario.duration_ns // tick_ns
+    if n < 1:
+        raise ValueError(f"duration {scenario.duration_s} s is shorter than one tick")
+
+    cycle = scenario.cycle
+    state = plant.initial_state(cycle.speed_at(0.0))
+    driver = PIDriver(cycle, scenario.driver, state.speed_m_s)
+    schedule = scenario.surfaces
+
+    rec_f = {
+        k: np.empty(n)
+        for k in (
+            "t_s", "speed_m_s", "speed_ref_m_s", "accel_m_s2", "accel_request_m_s2",
+            "position_m", "heave_m", "pitch_rad", "surface_B", "surface_C", "surface_D",
+            "surface_E",
+        )
+    }
+    rec_w = {k: np.empty((n, 4)) for k in ("omega_rad_s", "slip", "mu", "fx_n", "fz_n", "torque_nm")}
+    wheel_power = np.empty((n, 4))
+    surface_index = np.empty(n, dtype=np.int16)
+    rain_code = np.empty(n, dtype=np.int8)
+    gnss_t: list[float] = []
+    gnss_y: list[float] = []
+    wheel_t: list[float] = []
+    wheel_y: list[FloatArray] = []
+
+    accel = 0.0
+    torque = np.zeros(4)
+    driver_torque = torque
+    accel_request = 0.0
+    bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
+    for k in range(n):
+        t_ns = k * tick_ns
+        t_s = t_ns / NS_PER_S
+        if sensors.gnss_due(t_ns):
+            gnss_t.append(t_s)
+            gnss_y.append(sensors.gnss_speed(state.speed_m_s))
+        if sensors.wheel_speeds_due(t_ns):
+            wheel_t.append(t_s)
+            wheel_y.append(sensors.wheel_speeds(state.omega_rad_s))
+        if t_ns % DRIVER_PERIOD_NS == 0:
+            accel_request = driver.accel_request(t_s, state.speed_m_s, accel)
+            driver_torque = driver_wheel_torques(accel_request, vehicle)
+        torque = driver_torque
+        omega_start = state.omega_rad_s
+        idx = schedule.index_at(t_ns)
+        surface = schedule.changes[idx].surface
+        out = plant.advance(state, torque, surface.tyre, tick_ns)
+        accel = out.accel_m_s2
+
+        t_end_ns = t_ns + tick_ns
+        t_end_s = t_end_ns / NS_PER_S
+        rec_f["t_s"][k] = t_end_s
+        rec_f["speed_m_s"][k] = state.speed_m_s
+        rec_f["speed_ref_m_s"][k] = cycle.speed_at(t_end_s)
+        rec_f["accel_m_s2"][k] = accel
+        rec_f["accel_request_m_s2"][k] = accel_request
+        rec_f["position_m"][k] = state.position_m
+        rec_f["heave_m"][k] = state.heave_m
+        rec_f["pitch_rad"][k] = state.pitch_rad
+        tyre = surface.tyre
+        rec_f["surface_B"][k] = tyre.B
+        rec_f["surface_C"][k] = tyre.C
+        rec_f["surface_D"][k] = tyre.D
+        rec_f["surface_E"][k] = tyre.E
+        rec_w["omega_rad_s"][k] = state.omega_rad_s
+        rec_w["slip"][k] = out.slip
+        rec_w["mu"][k] = out.mu
+        rec_w["fx_n"][k] = out.fx_n
+        rec_w["fz_n"][k] = out.fz_n
+        rec_w["torque_nm"][k] = torque
+        # Torque is held over the tick; the mean of the start and end spins gives its power.
+        wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
+        surface_index[k] = idx
+        rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
+        if k % 256 == 0:
+            bar.update(min(256, n - k))
+    bar.close()
+    sim_wall_s = time.perf_counter() - wall0
+
+    power, power_regen = total_power_w(wheel_power, vehicle.regen_efficiency)
+    t = rec_f["t_s"]
+    energy = cumulative_energy_j(t, power)
+    energy_regen = cumulative_energy_j(t, power_regen)
+    ts: dict[str, npt.NDArray[Any]] = {**rec_f, **rec_w}
+    ts["peak_mu"] = rec_f["surface_D"].copy()
+    ts["mu_front"] = rec_w["mu"][:, :2].mean(axis=1)
+    ts["mu_rear"] = rec_w["mu"][:, 2:].mean(axis=1)
+    ts["slip_front"] = rec_w["slip"][:, :2].mean(axis=1)
+    ts["slip_rear"] = rec_w["slip"][:, 2:].mean(axis=1)
+    ts["wheel_power_w"] = wheel_power
+    ts["power_w"] = power
+    ts["power_regen_w"] = power_regen
+    ts["energy_j"] = energy
+    ts["energy_regen_j"] = energy_regen
+    ts["surface_index"] = surface_index
+    ts["rain_sensor"] = rain_code
+    ts["rain_sensor_states"] = np.array(RAIN_SENSOR_STATES)
+    ts["surface_names"] = np.array([c.surface.name for c in schedule.changes])
+    ts["gnss_t_s"] = np.array(gnss_t)
+    ts["gnss_speed_m_s"] = np.array(gnss_y)
+    ts["wheel_speed_t_s"] = np.array(wheel_t)
+    ts["wheel_speed_rad_s"] = np.array(wheel_y).reshape(-1, 4)
+
+    err_kmh = (ts["speed_m_s"] - ts["speed_ref_m_s"]) * KMH_PER_M_S
+    duration = float(t[-1])
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "source": scenario.source,
+        "seed": scenario.seed,
+        "ecu": "none",
+        "vehicle": vehicle.label,
+        "wall_s": sim_wall_s,
+        "sim_s": duration,
+        "real_time_factor": duration / sim_wall_s if sim_wall_s > 0 else math.inf,
+        "tick_ns": tick_ns,
+        "plant_substep_ns": substep_ns,
+        "speed_error_max_kmh": float(np.max(np.abs(err_kmh))),
+        "speed_error_rms_kmh": float(np.sqrt(np.mean(err_kmh**2))),
+        "distance_m": float(state.position_m),
+        "mean_power_kw": float(energy[-1] / duration / 1e3),
+        "mean_power_regen_kw": float(energy_regen[-1] / duration / 1e3),
+        "energy_kwh": float(energy[-1] / 3.6e6),
+        "energy_regen_kwh": float(energy_regen[-1] / 3.6e6),
+        "surface_changes": len(schedule.changes) - 1,
+        "gnss_samples": len(gnss_t),
+        "wheel_speed_samples": len(wheel_t),
+    }
+    return RunResult(ts, summary)

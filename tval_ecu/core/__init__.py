@@ -1,0 +1,1 @@
+"""The ECU's pure numerical core: no CAN, no clocks, no logging."""

@@ -1,0 +1,28 @@
+"""The estimator's prior box over the augmented state (paper Table init).
+
+The paper prints E's range as [2.0, -12]; it is read as E in [-12, 2]
+(``../shared/docs/paper-notes.md``). The bench checks its road surfaces against the
+Magic Formula part of this box, because a truth outside it cannot be found by a filter
+whose particles never leave it.
+"""
+
+from __future__ import annotations
+
+from types import MappingProxyType
+from typing import Final
+
+#: Initial ranges (low, high) of the augmented state chi = [v, omega_f, omega_r, B, C, D, E].
+PRIOR_BOX: Final = MappingProxyType(
+    {
+        "v_m_s": (0.5, 4.5),
+        "omega_f_rad_s": (2.0, 9.0),
+        "omega_r_rad_s": (2.0, 9.0),
+        "B": (4.0, 21.0),
+        "C": (1.3, 1.7),
+        "D": (0.2, 1.6),
+        "E": (-12.0, 2.0),
+    }
+)
+
+#: The Magic Formula parameters, in order.
+TYRE_PARAMETER_NAMES: Final = ("B", "C", "D", "E")

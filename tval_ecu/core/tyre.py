@@ -1,0 +1,184 @@
+"""Longitudinal Magic Formula tyre model (paper eq. magic) and slip ratio (eq. slip).
+
+One model serves all four tyres, the bench's "true" tyres and the ECU's estimator alike:
+
+.. math::
+
+    \\mu(\\kappa) = D \\sin\\big(C \\arctan(\\varphi)\\big), \\qquad
+    \\varphi = B\\kappa - E\\,(B\\kappa - \\arctan B\\kappa)
+
+with B the stiffness, C the shape, D the peak and E the curvature factor. The function
+is odd in the slip ratio kappa: driving (kappa > 0) and braking (kappa < 0) are
+mirror images. Every function here broadcasts over numpy arrays of any shape (a scalar
+parameter set against a slip vector, or one parameter set per particle).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+
+FloatArray = npt.NDArray[np.float64]
+ArrayLike = float | npt.NDArray[np.floating]
+
+#: Speed (m/s) below which the slip ratio's denominator is held, so that standstill gives
+#: a finite slip: eq. slip divides by U.
+SLIP_SPEED_FLOOR_M_S = 0.5
+
+
+class MagicFormula(NamedTuple):
+    """One Magic Formula parameter set (B, C, D, E); fields may be arrays that broadcast."""
+
+    B: ArrayLike
+    C: ArrayLike
+    D: ArrayLike
+    E: ArrayLike
+
+
+def _phi(kappa: ArrayLike, B: ArrayLike, E: ArrayLike) -> FloatArray:
+    bk = np.multiply(B, kappa)
+    return np.asarray(bk - np.multiply(E, bk - np.arctan(bk)), dtype=np.float64)
+
+
+def mu(kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike) -> FloatArray:
+    """Friction coefficient at slip ratio ``kappa`` (eq. magic).
+
+    .. math:: \\mu = D \\sin(C \\arctan(B\\kappa - E(B\\kappa - \\arctan B\\kappa)))
+
+    Parameters
+    ----------
+    kappa
+        Longitudinal slip ratio (-), any shape.
+    B, C, D, E
+        Stiffness, shape, peak and curvature factors; broadcast against ``kappa``.
+
+    Returns
+    -------
+    numpy.ndarray
+        mu (-), the broadcast shape of the inputs.
+    """
+    return np.asarray(np.multiply(D, np.sin(np.multiply(C, np.arctan(_phi(kappa, B, E))))))
+
+
+def mu_and_slope(
+    kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike
+) -> tuple[FloatArray, FloatArray]:
+    """Magic Formula friction and its slip derivative, sharing the intermediate terms.
+
+    .. math::
+
+        \\mu = D\\sin(C\\arctan\\varphi), \\qquad
+        \\frac{d\\mu}{d\\kappa} = D\\cos(C\\arctan\\varphi)\\,\\frac{C}{1+\\varphi^2}\\,
+        B\\Big(1 - E + \\frac{E}{1 + (B\\kappa)^2}\\Big)
+
+    Parameters
+    ----------
+    kappa, B, C, D, E
+        As for :func:`mu`.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        (mu, d mu / d kappa), each the broadcast shape of the inputs; mu is odd and
+        its derivative even in kappa.
+    """
+    bk = np.multiply(B, kappa)
+    phi = bk - np.multiply(E, bk - np.arctan(bk))
+    dphi = np.multiply(B, 1.0 - np.asarray(E) + np.divide(E, 1.0 + bk * bk))
+    c_atan = np.multiply(C, np.arctan(phi))
+    mu_value = np.multiply(D, np.sin(c_atan))
+    slope = np.multiply(D, np.cos(c_atan)) * np.divide(C, 1.0 + phi * phi) * dphi
+    return np.asarray(mu_value), np.asarray(slope)
+
+
+def dmu_dkappa(
+    kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike
+) -> FloatArray:
+    """Slip derivative of the Magic Formula, d mu / d kappa (see :func:`mu_and_slope`)."""
+    return mu_and_slope(kappa, B, C, D, E)[1]
+
+
+def slip_ratio(
+    omega_rad_s: ArrayLike, speed_m_s: ArrayLike, radius_m: float
+) -> FloatArray:
+    """Longitudinal slip ratio (eq. slip) with a guarded denominator.
+
+    .. math:: \\kappa = \\frac{\\omega R - U}{\\max(|U|, U_{min})}
+
+    ``U_min`` is :data:`SLIP_SPEED_FLOOR_M_S`. Above it this is exactly eq. slip; below
+    it the slip, and with it the tyre force, fades linearly to zero as the car and the
+    wheel come to rest together, so standstill gives no division by zero.
+
+    Parameters
+    ----------
+    omega_rad_s
+        Wheel spin (rad/s).
+    speed_m_s
+        Longitudinal speed of the wheel centre (m/s).
+    radius_m
+        Rolling radius R (m).
+
+    Returns
+    -------
+    numpy.ndarray
+        kappa (-).
+    """
+    denom = np.maximum(np.abs(speed_m_s), SLIP_SPEED_FLOOR_M_S)
+    return np.asarray((np.multiply(omega_rad_s, radius_m) - speed_m_s) / denom)
+
+
+class TyrePeak(NamedTuple):
+    """Where the driving half of a Magic Formula curve peaks."""
+
+    kappa: FloatArray
+    """Slip ratio of the peak (-), > 0; the braking peak is at -kappa."""
+    mu: FloatArray
+    """Friction at the peak (-); equals D whenever C > 1 and the peak is reachable."""
+
+
+def peak(B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike) -> TyrePeak:
+    """Peak slip and peak friction of the driving branch (kappa > 0).
+
+    For C > 1 the curve peaks where C arctan(phi) = pi/2, i.e. phi* = tan(pi / (2C)),
+    and the peak value is D. phi(kappa) rises monotonically for E <= 1; for E > 1 it
+    rises only up to B kappa = 1/sqrt(E - 1), and if phi* lies above that maximum the
+    curve peaks there instead with a value below D. For C <= 1 the curve has no
+    interior peak (it rises towards D sin(C pi/2)); then the slip is reported as
+    inf and mu as that supremum. Solved by bisection on B kappa (vectorised, 80
+    halvings of [0, 1e4]: exact to rounding for any parameter set of the prior).
+
+    Parameters
+    ----------
+    B, C, D, E
+        Magic Formula factors; scalars or arrays that broadcast.
+
+    Returns
+    -------
+    TyrePeak
+        Peak slip and peak friction, the broadcast shape of the inputs.
+    """
+    B_a, C_a, D_a, E_a = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (B, C, D, E)))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u_turn = np.where(E_a > 1.0, 1.0 / np.sqrt(np.maximum(E_a - 1.0, 1e-300)), 1e4)
+        phi_star = np.where(C_a > 1.0, np.tan(np.pi / (2.0 * C_a)), np.inf)
+
+    def phi_of_u(u: FloatArray) -> FloatArray:
+        return np.asarray(u - E_a * (u - np.arctan(u)))
+
+    reachable = phi_of_u(u_turn) >= phi_star
+    lo = np.zeros_like(B_a)
+    hi = u_turn.copy()
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        below = phi_of_u(mid) < phi_star
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    u_peak = np.where(reachable, 0.5 * (lo + hi), u_turn)
+    kappa_peak = u_peak / B_a
+    mu_peak = mu(kappa_peak, B_a, C_a, D_a, E_a)
+    no_peak = C_a <= 1.0
+    kappa_peak = np.where(no_peak, np.inf, kappa_peak)
+    mu_peak = np.where(no_peak, D_a * np.sin(C_a * np.pi / 2.0), mu_peak)
+    return TyrePeak(kappa=np.asarray(kappa_peak), mu=np.asarray(mu_peak))
