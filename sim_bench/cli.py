@@ -21,9 +21,13 @@ def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="tval-bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario on the bench and write its results")
-    run.add_argument("--scenario", required=True, help="built-in scenario name or path to a .toml file")
     run.add_argument(
-        "--ecu", choices=ECU_MODES, default="none",
+        "--scenario", required=True, help="built-in scenario name or path to a .toml file"
+    )
+    run.add_argument(
+        "--ecu",
+        choices=ECU_MODES,
+        default="none",
         help="none: the driver's torques go straight to the plant (no ECU in the loop)",
     )
     run.add_argument("--out", type=Path, required=True, help="output folder")

@@ -20,9 +20,28 @@ KMH_PER_M_S: Final = 3.6
 
 #: EUDC breakpoints (t s, km/h), manual-gearbox version (paper-notes "The demonstration scenario").
 EUDC_BREAKPOINTS: Final = (
-    (0, 0), (20, 0), (25, 15), (27, 15), (36, 35), (38, 35), (46, 50), (48, 50), (61, 70),
-    (111, 70), (119, 50), (188, 50), (201, 70), (251, 70), (286, 100), (316, 100),
-    (336, 120), (346, 120), (362, 80), (370, 50), (380, 0), (400, 0),
+    (0, 0),
+    (20, 0),
+    (25, 15),
+    (27, 15),
+    (36, 35),
+    (38, 35),
+    (46, 50),
+    (48, 50),
+    (61, 70),
+    (111, 70),
+    (119, 50),
+    (188, 50),
+    (201, 70),
+    (251, 70),
+    (286, 100),
+    (316, 100),
+    (336, 120),
+    (346, 120),
+    (362, 80),
+    (370, 50),
+    (380, 0),
+    (400, 0),
 )
 
 _TABLE_FILES: Final = {"NEDC": "nedc.csv", "WLTC3B": "wltc_class3b.csv"}
@@ -131,7 +150,9 @@ def _parse_csv_lines(lines: list[str], source: str, name: str) -> DriveCycle:
         if v < 0.0:
             raise CycleError(f"{source}:{lineno}: speed_kmh = {v} must be >= 0")
         if times and t <= times[-1]:
-            raise CycleError(f"{source}:{lineno}: t_s = {t} does not increase (previous {times[-1]})")
+            raise CycleError(
+                f"{source}:{lineno}: t_s = {t} does not increase (previous {times[-1]})"
+            )
         times.append(t)
         speeds.append(v / KMH_PER_M_S)
     if len(times) < 2:

@@ -1,4 +1,4 @@
-"""Driver model: the paper's PI driver and the driver's wheel-torque allocation.
+r"""Driver model: the paper's PI driver and the driver's wheel-torque allocation.
 
 Reading of the paper's PI driver (kP = 0.01, kI = 15, sec. 6): the paper says the driver
 "tracks the reference acceleration profile" that the drive cycle provides, so the PI acts
@@ -6,8 +6,8 @@ on the acceleration-tracking error e_a = a_ref - a:
 
 .. math::
 
-    a_{req} = k_P\\, e_a + k_I \\int_0^t e_a\\, dt
-            = k_P (a_{ref} - a) + k_I \\big[(v_{ref} - v) - (v_{ref,0} - v_0)\\big]
+    a_{req} = k_P\, e_a + k_I \int_0^t e_a\, dt
+            = k_P (a_{ref} - a) + k_I \big[(v_{ref} - v) - (v_{ref,0} - v_0)\big]
 
 The integral of the acceleration error is the speed error (less its initial value), and
 it is evaluated that way, exactly, rather than by summing sampled accelerations (which
@@ -78,13 +78,14 @@ class PIDriver:
 
 
 def driver_wheel_torques(accel_request_m_s2: float, params: VehicleParams) -> FloatArray:
-    """Driver's wheel torques (N m, FL FR RL RR) for an acceleration request.
+    r"""Driver's wheel torques (N m, FL FR RL RR) for an acceleration request.
 
     .. math::
 
-        T = (m + 4 I_w / R^2)\\, a_{req} R;\\quad
-        T \\ge 0: T_{FL} = T_{FR} = T/2;\\quad
-        T < 0: T_{f} = \\tfrac{T}{2} \\frac{N_f}{N_f + N_r},\\ T_{r} = \\tfrac{T}{2} \\frac{N_r}{N_f + N_r}
+        T = (m + 4 I_w / R^2)\, a_{req} R;\quad
+        T \ge 0: T_{FL} = T_{FR} = T/2;\quad
+        T < 0: T_{f} = \tfrac{T}{2} \frac{N_f}{N_f + N_r},\
+               T_{r} = \tfrac{T}{2} \frac{N_r}{N_f + N_r}
     """
     if not math.isfinite(accel_request_m_s2):
         raise ValueError(f"acceleration request {accel_request_m_s2!r} must be finite")

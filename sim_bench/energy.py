@@ -23,13 +23,15 @@ def wheel_power_w(torque_nm: FloatArray, omega_rad_s: FloatArray) -> FloatArray:
     return np.asarray(torque_nm * omega_rad_s)
 
 
-def total_power_w(wheel_power: FloatArray, regen_efficiency: float) -> tuple[FloatArray, FloatArray]:
-    """Total power without and with regeneration (W), summed over the last axis.
+def total_power_w(
+    wheel_power: FloatArray, regen_efficiency: float
+) -> tuple[FloatArray, FloatArray]:
+    r"""Total power without and with regeneration (W), summed over the last axis.
 
     .. math::
 
-        P = \\sum_j \\max(P_j, 0), \\qquad
-        P_{regen} = \\sum_j \\big(\\max(P_j, 0) + \\eta \\min(P_j, 0)\\big)
+        P = \sum_j \max(P_j, 0), \qquad
+        P_{regen} = \sum_j \big(\max(P_j, 0) + \eta \min(P_j, 0)\big)
     """
     driving = np.maximum(wheel_power, 0.0)
     braking = np.minimum(wheel_power, 0.0)

@@ -1,4 +1,4 @@
-"""7-DOF straight-line vehicle plant: longitudinal, heave and pitch body motion plus four wheel spins.
+r"""7-DOF straight-line vehicle plant: body speed, heave and pitch, and four wheel spins.
 
 Degrees of freedom (paper sec. 2): body longitudinal speed U, heave z, pitch theta and
 the spin omega_j of the wheels FL, FR, RL, RR.
@@ -14,9 +14,9 @@ left is the rigid-body balance of the ground forces on the car:
 
 .. math::
 
-    m \\dot U &= \\sum_j F_{x,j} - \\tfrac12 \\rho C_d A\\, U^2                 \\quad (fx)\\\\
-    m \\ddot z &= N_f + N_r - m g                                              \\quad (fy)\\\\
-    I_{yy} \\ddot\\theta &= -h \\sum_j F_{x,j} - a N_f + b N_r                  \\quad (my)
+    m \dot U &= \sum_j F_{x,j} - \tfrac12 \rho C_d A\, U^2                 \quad (fx)\\
+    m \ddot z &= N_f + N_r - m g                                              \quad (fy)\\
+    I_{yy} \ddot\theta &= -h \sum_j F_{x,j} - a N_f + b N_r                  \quad (my)
 
 with N_f, N_r the axle normal loads (two wheels each, split equally: there is no roll
 degree of freedom). The suspension (eqs sus1, sus2) is a spring and a damper per corner
@@ -25,8 +25,8 @@ c_r = -z - b theta at the rear:
 
 .. math::
 
-    S_f = N_{f,0} + 2 k_f c_f + 2 c_{d,f} \\dot c_f, \\qquad
-    S_r = N_{r,0} + 2 k_r c_r + 2 c_{d,r} \\dot c_r
+    S_f = N_{f,0} + 2 k_f c_f + 2 c_{d,f} \dot c_f, \qquad
+    S_r = N_{r,0} + 2 k_r c_r + 2 c_{d,r} \dot c_r
 
 Anti-dive / anti-squat geometry (plant only, as in the paper): the linkage carries the
 vertical component F_x tan(beta) of each axle's longitudinal force, so the tyre load is
@@ -34,8 +34,8 @@ the spring-damper force plus that jacking force,
 
 .. math::
 
-    N_f = S_f - \\tan\\beta_f\\, F_{x,f}, \\qquad N_r = S_r + \\tan\\beta_r\\, F_{x,r},
-    \\qquad \\tan\\beta = p\\,h / l
+    N_f = S_f - \tan\beta_f\, F_{x,f}, \qquad N_r = S_r + \tan\beta_r\, F_{x,r},
+    \qquad \tan\beta = p\,h / l
 
 where p is the anti-dive (front) or anti-squat (rear) fraction of the vehicle file. With
 F_x = mu N this is solved for N in closed form each step. In steady state the axle loads
@@ -46,12 +46,13 @@ Wheels (eq. wheeldyn, tforce, magic, slip):
 
 .. math::
 
-    I_w \\dot\\omega_j = T_j - R F_{x,j} - R f_{rr} F_{z,j} \\tanh(\\omega_j / \\omega_0),
-    \\qquad F_{x,j} = \\mu(\\kappa_j) F_{z,j}
+    I_w \dot\omega_j = T_j - R F_{x,j} - R f_{rr} F_{z,j} \tanh(\omega_j / \omega_0),
+    \qquad F_{x,j} = \mu(\kappa_j) F_{z,j}
 
 Integration
 -----------
-Fixed step ``substep_ns`` (default 2 ms; ``tests/test_plant.py`` shows the bench figures agree with a 0.25 ms step). The wheel spin equations are stiff: their time
+Fixed step ``substep_ns`` (default 2 ms; ``tests/test_plant.py`` shows the bench figures
+agree with a 0.25 ms step). The wheel spin equations are stiff: their time
 constant I_w U / (R^2 F_z dmu/dkappa) is about 0.3 ms at 2 m/s on dry asphalt and shorter
 still as U falls. They are integrated with a **linearised backward-Euler (Rosenbrock-Euler) step**,
 
@@ -116,8 +117,13 @@ class PlantState:
     def copy(self) -> PlantState:
         """Deep copy (the wheel array is copied)."""
         return PlantState(
-            self.position_m, self.speed_m_s, self.heave_m, self.heave_rate_m_s,
-            self.pitch_rad, self.pitch_rate_rad_s, self.omega_rad_s.copy(),
+            self.position_m,
+            self.speed_m_s,
+            self.heave_m,
+            self.heave_rate_m_s,
+            self.pitch_rad,
+            self.pitch_rate_rad_s,
+            self.omega_rad_s.copy(),
         )
 
 
@@ -163,21 +169,19 @@ class VehiclePlant:
         self._drag_k = 0.5 * p.air_density_kg_m3 * p.drag_area_m2
 
     def initial_state(self, speed_m_s: float) -> PlantState:
-        """Static equilibrium at ``speed_m_s`` with the wheels rolling freely (zero slip)."""
+        """Return the static equilibrium at ``speed_m_s``, wheels rolling freely (zero slip)."""
         if not (math.isfinite(speed_m_s) and speed_m_s >= 0.0):
             raise ValueError(f"initial speed {speed_m_s!r} m/s must be finite and >= 0")
         omega = np.full(4, speed_m_s / self.params.radius_m)
         return PlantState(0.0, float(speed_m_s), 0.0, 0.0, 0.0, 0.0, omega)
 
-    def axle_loads(
-        self, state: PlantState, mu_wheels: FloatArray
-    ) -> tuple[float, float]:
-        """Axle normal loads (N) from suspension state and jacking (closed-form solve).
+    def axle_loads(self, state: PlantState, mu_wheels: FloatArray) -> tuple[float, float]:
+        r"""Axle normal loads (N) from suspension state and jacking (closed-form solve).
 
         .. math::
 
-            N_f = \\max\\Big(0, \\frac{S_f}{1 + \\tan\\beta_f \\bar\\mu_f}\\Big), \\quad
-            N_r = \\max\\Big(0, \\frac{S_r}{1 - \\tan\\beta_r \\bar\\mu_r}\\Big)
+            N_f = \max\Big(0, \frac{S_f}{1 + \tan\beta_f \bar\mu_f}\Big), \quad
+            N_r = \max\Big(0, \frac{S_r}{1 - \tan\beta_r \bar\mu_r}\Big)
 
         where the bar is the mean of the axle's two wheels (F_x,axle = mu-bar N_axle).
         """
@@ -243,8 +247,11 @@ class VehiclePlant:
         # Wheels: linearised backward Euler on I_w dw/dt = T - R Fx - M_rr, including the
         # step's known change of U (df/dU = -J (1 + kappa) / R above the slip floor,
         # -J / R below it), so that a steadily accelerating wheel is tracked without lag.
-        rolling = p.rolling_resistance_coeff * radius * fz * np.tanh(
-            omega / ROLLING_RESISTANCE_OMEGA_RAD_S
+        rolling = (
+            p.rolling_resistance_coeff
+            * radius
+            * fz
+            * np.tanh(omega / ROLLING_RESISTANCE_OMEGA_RAD_S)
         )
         f = (torque_nm - radius * fx - rolling) / p.inertia_kg_m2
         jac = self.wheel_jacobian(state, slope, fz)

@@ -18,11 +18,11 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import numpy.typing as npt  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import numpy.typing as npt
 
-from sim_bench.runner import KMH_PER_M_S, RunResult  # noqa: E402
+from sim_bench.runner import KMH_PER_M_S, RunResult
 
 PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
 

@@ -88,12 +88,23 @@ def run_offline(
     rec_f = {
         k: np.empty(n)
         for k in (
-            "t_s", "speed_m_s", "speed_ref_m_s", "accel_m_s2", "accel_request_m_s2",
-            "position_m", "heave_m", "pitch_rad", "surface_B", "surface_C", "surface_D",
+            "t_s",
+            "speed_m_s",
+            "speed_ref_m_s",
+            "accel_m_s2",
+            "accel_request_m_s2",
+            "position_m",
+            "heave_m",
+            "pitch_rad",
+            "surface_B",
+            "surface_C",
+            "surface_D",
             "surface_E",
         )
     }
-    rec_w = {k: np.empty((n, 4)) for k in ("omega_rad_s", "slip", "mu", "fx_n", "fz_n", "torque_nm")}
+    rec_w = {
+        k: np.empty((n, 4)) for k in ("omega_rad_s", "slip", "mu", "fx_n", "fz_n", "torque_nm")
+    }
     wheel_power = np.empty((n, 4))
     surface_index = np.empty(n, dtype=np.int16)
     rain_code = np.empty(n, dtype=np.int8)

@@ -56,10 +56,23 @@ from tval_ecu.core.prior import PRIOR_BOX, TYRE_PARAMETER_NAMES
 from tval_ecu.core.tyre import MagicFormula
 from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 
-_TOP_KEYS: Final = ("name", "duration_s", "seed", "vehicle", "cycle", "sensors", "driver", "surface")
+_TOP_KEYS: Final = (
+    "name",
+    "duration_s",
+    "seed",
+    "vehicle",
+    "cycle",
+    "sensors",
+    "driver",
+    "surface",
+)
 _CYCLE_KEYS: Final = ("name", "file", "speed_offset_m_s")
 _SURFACE_KEYS: Final = (
-    "t_s", "name", *TYRE_PARAMETER_NAMES, "rain_sensor", "rain_sensor_delay_s",
+    "t_s",
+    "name",
+    *TYRE_PARAMETER_NAMES,
+    "rain_sensor",
+    "rain_sensor_delay_s",
     "allow_outside_prior",
 )
 _SENSOR_KEYS: Final = tuple(f.name for f in fields(SensorConfig))
@@ -121,7 +134,9 @@ def _table(data: Mapping[str, Any], key: str, src: str) -> Mapping[str, Any]:
 
 def _parse_cycle(data: Mapping[str, Any], base: Path, src: str) -> DriveCycle:
     if "cycle" not in data:
-        raise ScenarioError(f"{src}: missing table [cycle] (with name = one of {BUILTIN_CYCLES} or file)")
+        raise ScenarioError(
+            f"{src}: missing table [cycle] (with name = one of {BUILTIN_CYCLES} or file)"
+        )
     table = _table(data, "cycle", src)
     _check_keys(table, _CYCLE_KEYS, "cycle.", src)
     has_name, has_file = "name" in table, "file" in table
@@ -233,9 +248,7 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
     driver_t = _table(data, "driver", src)
     _check_keys(driver_t, _DRIVER_KEYS, "driver.", src)
     try:
-        sensors = SensorConfig(
-            **{k: _number(v, f"sensors.{k}", src) for k, v in sensors_t.items()}
-        )
+        sensors = SensorConfig(**{k: _number(v, f"sensors.{k}", src) for k, v in sensors_t.items()})
     except ValueError as exc:
         raise ScenarioError(f"{src}: {exc}") from None
     driver = DriverGains(**{k: _number(v, f"driver.{k}", src) for k, v in driver_t.items()})
@@ -266,8 +279,15 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
         changes.append(change)
 
     return Scenario(
-        name=name, source=src, duration_s=duration_s, seed=seed, vehicle=vehicle, cycle=cycle,
-        surfaces=SurfaceSchedule(changes), sensors=sensors, driver=driver,
+        name=name,
+        source=src,
+        duration_s=duration_s,
+        seed=seed,
+        vehicle=vehicle,
+        cycle=cycle,
+        surfaces=SurfaceSchedule(changes),
+        sensors=sensors,
+        driver=driver,
     )
 
 

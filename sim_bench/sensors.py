@@ -64,7 +64,9 @@ class SensorModel:
     ) -> None:
         self.config = config
         self.gnss_period_ns = period_ns_from_rate(config.gnss_rate_hz, "gnss_rate_hz")
-        self.wheel_period_ns = period_ns_from_rate(config.wheel_speed_rate_hz, "wheel_speed_rate_hz")
+        self.wheel_period_ns = period_ns_from_rate(
+            config.wheel_speed_rate_hz, "wheel_speed_rate_hz"
+        )
         self._rng_gnss = rng_gnss
         self._rng_wheels = rng_wheels
         self._sd_gnss = math.sqrt(config.gnss_variance_m2_s2)

@@ -9,6 +9,7 @@ lags the road.
 from __future__ import annotations
 
 import bisect
+import itertools
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -68,7 +69,7 @@ class SurfaceSchedule:
         if not changes or changes[0].t_ns != 0:
             raise ValueError("a surface schedule needs a first change at t = 0")
         times = [c.t_ns for c in changes]
-        if any(t1 <= t0 for t0, t1 in zip(times, times[1:], strict=False)):
+        if any(t1 <= t0 for t0, t1 in itertools.pairwise(times)):
             raise ValueError(f"surface change times must increase strictly, got {times}")
         if any(c.sensor_delay_ns < 0 for c in changes):
             raise ValueError("rain sensor delays must be >= 0")

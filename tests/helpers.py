@@ -9,8 +9,12 @@ from tval_ecu.core.tyre import MagicFormula
 
 
 def brake_holding_slip(
-    plant: VehiclePlant, state: PlantState, surface: MagicFormula, kappa: float,
-    stop_speed_m_s: float = 0.05, max_s: float = 60.0,
+    plant: VehiclePlant,
+    state: PlantState,
+    surface: MagicFormula,
+    kappa: float,
+    stop_speed_m_s: float = 0.05,
+    max_s: float = 60.0,
 ) -> float:
     """Brake all four wheels at slip ``kappa`` (< 0) until the car stops; return the distance.
 
@@ -29,7 +33,8 @@ def brake_holding_slip(
         rolling = p.rolling_resistance_coeff * p.radius_m * fz * np.tanh(state.omega_rad_s / 0.5)
         torque = (
             p.inertia_kg_m2 * (omega_target - state.omega_rad_s) * (1.0 - h * jac) / h
-            + p.radius_m * mu_w * fz + rolling
+            + p.radius_m * mu_w * fz
+            + rolling
         )
         plant.substep(state, np.minimum(torque, 0.0), surface)
     raise AssertionError("the car did not stop")

@@ -26,10 +26,10 @@ def test_static_equilibrium_loads_sum_to_weight_and_split_by_cog():
     state.heave_m, state.pitch_rad = 0.03, -0.01  # released from a displaced position
     out = run_for(plant, state, np.zeros(4), DRY, 8.0)
     weight = VEHICLE.mass_kg * GRAVITY_M_S2
-    l, a = VEHICLE.wheelbase_m, VEHICLE.cog_to_front_axle_m
+    wheelbase, a = VEHICLE.wheelbase_m, VEHICLE.cog_to_front_axle_m
     assert out.fz_n.sum() == pytest.approx(weight, rel=1e-4)
-    assert out.fz_n[:2].sum() == pytest.approx(weight * (l - a) / l, rel=1e-3)
-    assert out.fz_n[2:].sum() == pytest.approx(weight * a / l, rel=1e-3)
+    assert out.fz_n[:2].sum() == pytest.approx(weight * (wheelbase - a) / wheelbase, rel=1e-3)
+    assert out.fz_n[2:].sum() == pytest.approx(weight * a / wheelbase, rel=1e-3)
     assert abs(state.heave_m) < 1e-4 and abs(state.pitch_rad) < 1e-4
 
 
@@ -45,7 +45,9 @@ def test_steady_acceleration_load_transfer_is_m_a_h_over_l(torque_nm):
     assert nf0 - out.fz_n[:2].sum() == pytest.approx(expected, rel=0.05)
     assert out.fz_n[2:].sum() - nr0 == pytest.approx(expected, rel=0.05)
     # Anti-squat / anti-dive geometry makes the pitch smaller than with plain springs.
-    plain = VehiclePlant(VEHICLE.with_overrides({"anti_dive_front_frac": 0.0, "anti_squat_rear_frac": 0.0}))
+    plain = VehiclePlant(
+        VEHICLE.with_overrides({"anti_dive_front_frac": 0.0, "anti_squat_rear_frac": 0.0})
+    )
     state_plain = plain.initial_state(6.0)
     run_for(plain, state_plain, [torque_nm] * 4, DRY, 2.5)
     assert abs(state.pitch_rad) < abs(state_plain.pitch_rad)

@@ -48,7 +48,7 @@ def test_derivative_matches_central_differences(params):
     h = 1e-6
     fd = (mu(k + h, *params) - mu(k - h, *params)) / (2 * h)
     np.testing.assert_allclose(dmu_dkappa(k, *params), fd, rtol=1e-6, atol=1e-7)
-    value, slope = mu_and_slope(k, *params)
+    value, _ = mu_and_slope(k, *params)
     np.testing.assert_array_equal(value, mu(k, *params))
 
 

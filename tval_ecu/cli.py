@@ -23,7 +23,9 @@ def _parser() -> argparse.ArgumentParser:
     params = sub.add_parser(
         "params", help="load and check a vehicle data file; print it with derived figures as JSON"
     )
-    params.add_argument("--vehicle", type=Path, default=None, help="vehicle TOML (default: built-in sedan)")
+    params.add_argument(
+        "--vehicle", type=Path, default=None, help="vehicle TOML (default: built-in sedan)"
+    )
     return parser
 
 

@@ -65,10 +65,12 @@ class VehicleParams:
             w * self.cog_to_front_axle_m / self.wheelbase_m,
         )
 
-    def with_overrides(self, overrides: Mapping[str, Any], where: str = "[vehicle]") -> VehicleParams:
+    def with_overrides(
+        self, overrides: Mapping[str, Any], where: str = "[vehicle]"
+    ) -> VehicleParams:
         """Return a copy with some fields replaced, checked like the data file."""
         known = {f.name for f in dataclasses.fields(self)} - {"label"}
-        values: dict[str, float] = {}
+        values: dict[str, Any] = {}
         for key, value in overrides.items():
             if key not in known:
                 raise VehicleConfigError(
@@ -82,13 +84,26 @@ class VehicleParams:
     def validate(self, where: str = "vehicle") -> None:
         """Check ranges that the physics needs; raise :class:`VehicleConfigError`."""
         positive = (
-            "mass_kg", "pitch_inertia_kg_m2", "wheelbase_m", "cog_height_m", "radius_m",
-            "inertia_kg_m2", "spring_front_n_m", "spring_rear_n_m", "max_drive_torque_nm",
-            "max_brake_torque_nm", "max_torque_rate_nm_s",
+            "mass_kg",
+            "pitch_inertia_kg_m2",
+            "wheelbase_m",
+            "cog_height_m",
+            "radius_m",
+            "inertia_kg_m2",
+            "spring_front_n_m",
+            "spring_rear_n_m",
+            "max_drive_torque_nm",
+            "max_brake_torque_nm",
+            "max_torque_rate_nm_s",
         )
         non_negative = (
-            "rolling_resistance_coeff", "damper_front_n_s_m", "damper_rear_n_s_m",
-            "anti_dive_front_frac", "anti_squat_rear_frac", "air_density_kg_m3", "drag_area_m2",
+            "rolling_resistance_coeff",
+            "damper_front_n_s_m",
+            "damper_rear_n_s_m",
+            "anti_dive_front_frac",
+            "anti_squat_rear_frac",
+            "air_density_kg_m3",
+            "drag_area_m2",
         )
         for name in positive:
             if not getattr(self, name) > 0.0:
@@ -115,12 +130,19 @@ _TABLES: dict[str, tuple[str, ...]] = {
     "geometry": ("wheelbase_m", "cog_to_front_axle_m", "cog_height_m"),
     "wheel": ("radius_m", "inertia_kg_m2", "rolling_resistance_coeff"),
     "suspension": (
-        "spring_front_n_m", "spring_rear_n_m", "damper_front_n_s_m", "damper_rear_n_s_m",
-        "anti_dive_front_frac", "anti_squat_rear_frac",
+        "spring_front_n_m",
+        "spring_rear_n_m",
+        "damper_front_n_s_m",
+        "damper_rear_n_s_m",
+        "anti_dive_front_frac",
+        "anti_squat_rear_frac",
     ),
     "aero": ("air_density_kg_m3", "drag_area_m2"),
     "motor": (
-        "max_drive_torque_nm", "max_brake_torque_nm", "max_torque_rate_nm_s", "regen_efficiency",
+        "max_drive_torque_nm",
+        "max_brake_torque_nm",
+        "max_torque_rate_nm_s",
+        "regen_efficiency",
     ),
 }
 

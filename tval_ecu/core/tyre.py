@@ -1,11 +1,11 @@
-"""Longitudinal Magic Formula tyre model (paper eq. magic) and slip ratio (eq. slip).
+r"""Longitudinal Magic Formula tyre model (paper eq. magic) and slip ratio (eq. slip).
 
 One model serves all four tyres, the bench's "true" tyres and the ECU's estimator alike:
 
 .. math::
 
-    \\mu(\\kappa) = D \\sin\\big(C \\arctan(\\varphi)\\big), \\qquad
-    \\varphi = B\\kappa - E\\,(B\\kappa - \\arctan B\\kappa)
+    \mu(\kappa) = D \sin\big(C \arctan(\varphi)\big), \qquad
+    \varphi = B\kappa - E\,(B\kappa - \arctan B\kappa)
 
 with B the stiffness, C the shape, D the peak and E the curvature factor. The function
 is odd in the slip ratio kappa: driving (kappa > 0) and braking (kappa < 0) are
@@ -43,9 +43,9 @@ def _phi(kappa: ArrayLike, B: ArrayLike, E: ArrayLike) -> FloatArray:
 
 
 def mu(kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike) -> FloatArray:
-    """Friction coefficient at slip ratio ``kappa`` (eq. magic).
+    r"""Friction coefficient at slip ratio ``kappa`` (eq. magic).
 
-    .. math:: \\mu = D \\sin(C \\arctan(B\\kappa - E(B\\kappa - \\arctan B\\kappa)))
+    .. math:: \mu = D \sin(C \arctan(B\kappa - E(B\kappa - \arctan B\kappa)))
 
     Parameters
     ----------
@@ -65,13 +65,13 @@ def mu(kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike)
 def mu_and_slope(
     kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike
 ) -> tuple[FloatArray, FloatArray]:
-    """Magic Formula friction and its slip derivative, sharing the intermediate terms.
+    r"""Magic Formula friction and its slip derivative, sharing the intermediate terms.
 
     .. math::
 
-        \\mu = D\\sin(C\\arctan\\varphi), \\qquad
-        \\frac{d\\mu}{d\\kappa} = D\\cos(C\\arctan\\varphi)\\,\\frac{C}{1+\\varphi^2}\\,
-        B\\Big(1 - E + \\frac{E}{1 + (B\\kappa)^2}\\Big)
+        \mu = D\sin(C\arctan\varphi), \qquad
+        \frac{d\mu}{d\kappa} = D\cos(C\arctan\varphi)\,\frac{C}{1+\varphi^2}\,
+        B\Big(1 - E + \frac{E}{1 + (B\kappa)^2}\Big)
 
     Parameters
     ----------
@@ -100,12 +100,10 @@ def dmu_dkappa(
     return mu_and_slope(kappa, B, C, D, E)[1]
 
 
-def slip_ratio(
-    omega_rad_s: ArrayLike, speed_m_s: ArrayLike, radius_m: float
-) -> FloatArray:
-    """Longitudinal slip ratio (eq. slip) with a guarded denominator.
+def slip_ratio(omega_rad_s: ArrayLike, speed_m_s: ArrayLike, radius_m: float) -> FloatArray:
+    r"""Longitudinal slip ratio (eq. slip) with a guarded denominator.
 
-    .. math:: \\kappa = \\frac{\\omega R - U}{\\max(|U|, U_{min})}
+    .. math:: \kappa = \frac{\omega R - U}{\max(|U|, U_{min})}
 
     ``U_min`` is :data:`SLIP_SPEED_FLOOR_M_S`. Above it this is exactly eq. slip; below
     it the slip, and with it the tyre force, fades linearly to zero as the car and the
@@ -159,7 +157,9 @@ def peak(B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike) -> TyrePeak:
     TyrePeak
         Peak slip and peak friction, the broadcast shape of the inputs.
     """
-    B_a, C_a, D_a, E_a = np.broadcast_arrays(*(np.asarray(x, dtype=np.float64) for x in (B, C, D, E)))
+    B_a, C_a, D_a, E_a = np.broadcast_arrays(
+        *(np.asarray(x, dtype=np.float64) for x in (B, C, D, E))
+    )
     with np.errstate(divide="ignore", invalid="ignore"):
         u_turn = np.where(E_a > 1.0, 1.0 / np.sqrt(np.maximum(E_a - 1.0, 1e-300)), 1e4)
         phi_star = np.where(C_a > 1.0, np.tan(np.pi / (2.0 * C_a)), np.inf)

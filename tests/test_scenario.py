@@ -1,0 +1,153 @@
+import textwrap
+
+import pytest
+
+from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
+
+GOOD = """
+name = "t"
+seed = 1
+[cycle]
+name = "EUDC"
+speed_offset_m_s = 2.0
+[[surface]]
+t_s = 0.0
+name = "dry"
+[[surface]]
+t_s = 120.0
+B = 9.0
+C = 1.5
+D = 0.55
+E = 0.3
+rain_sensor = "rain"
+"""
+
+
+def write(tmp_path, text):
+    f = tmp_path / "s.toml"
+    f.write_text(textwrap.dedent(text))
+    return f
+
+
+def test_builtin_scenarios_load():
+    names = builtin_scenarios()
+    assert {"eudc-mixed", "eudc-dry", "short-mixed", "short-dry"} <= set(names)
+    for name in names:
+        load_scenario(name)
+
+
+def test_eudc_mixed_has_the_papers_features():
+    s = load_scenario("eudc-mixed")
+    assert s.duration_s == 400.0
+    assert len(s.surfaces.changes) - 1 == 9
+    sec = 1_000_000_000
+    assert s.surfaces.surface_at(65 * sec).name == "snow"
+    assert s.surfaces.surface_at(319 * sec).name == "snow"
+    assert s.surfaces.surface_at(320 * sec).name == "wet"
+    assert s.surfaces.surface_at(337 * sec).name == "wet"
+    assert s.cycle.speed_at(340.0) == pytest.approx(35.33, abs=0.01)
+
+
+def test_good_file_and_explicit_surface(tmp_path):
+    s = load_scenario(write(tmp_path, GOOD))
+    assert s.duration_s == 400.0  # the cycle's length
+    assert s.surfaces.surface_at(130 * 10**9).tyre.D == 0.55
+    assert s.surfaces.rain_sensor_at(130 * 10**9) == "rain"
+
+
+def test_rain_sensor_delay(tmp_path):
+    text = GOOD.replace('rain_sensor = "rain"', 'rain_sensor = "rain"\nrain_sensor_delay_s = 0.5')
+    s = load_scenario(write(tmp_path, text))
+    assert s.surfaces.surface_at(120 * 10**9).tyre.D == 0.55
+    assert s.surfaces.rain_sensor_at(120_499_999_999) == "dry"
+    assert s.surfaces.rain_sensor_at(120_500_000_000) == "rain"
+
+
+def test_vehicle_override(tmp_path):
+    s = load_scenario(write(tmp_path, GOOD + "\n[vehicle]\nmass_kg = 1800.0\n"))
+    assert s.vehicle.mass_kg == 1800.0
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            ('name = "t"', 'name = "t"\ncolour = "red"'),
+            r"unknown key 'colour'; allowed keys: name, duration_s",
+        ),
+        (('name = "t"\n', ""), "name is missing"),
+        (
+            ('[cycle]\nname = "EUDC"', '[cycle]\nname = "FTP"'),
+            "unknown cycle 'FTP'; built-in cycles: EUDC, NEDC, WLTC3b",
+        ),
+        (
+            ("t_s = 120.0", "t_s = 0.0"),
+            r"surface\[1\].t_s = 0.0 must be greater than surface\[0\].t_s",
+        ),
+        (
+            ("D = 0.55", "D = 1.9"),
+            r"surface\[1\].D = 1.9 .* outside the estimator prior D in \[0.2, 1.6\]",
+        ),
+        (("C = 1.5", "C = 2.0"), r"surface\[1\].C = 2.0 .* prior C in \[1.3, 1.7\]"),
+        (("E = 0.3\n", ""), r"surface\[1\] needs name .* missing: E"),
+        (
+            ('rain_sensor = "rain"', 'rain_sensor = "fog"'),
+            r"rain_sensor = 'fog'; allowed: dry, rain, snow",
+        ),
+        (
+            ('name = "dry"', 'name = "gravel"'),
+            r"'gravel' is not a built-in surface; allowed: dry, wet, snow, ice",
+        ),
+        (
+            ('name = "dry"', 'name = "ice"'),
+            r"surface\[0\].D = 0.1 \(surface 'ice'\) is outside .* allow_outside_prior",
+        ),
+        (("seed = 1", "seed = -3"), "seed = -3 must be an integer >= 0"),
+        (
+            ("seed = 1", "seed = 1\nduration_s = 100.0"),
+            r"surface\[1\].t_s = 120.0 is not before the end",
+        ),
+        (
+            ("speed_offset_m_s = 2.0", 'speed_offset_m_s = "2"'),
+            "cycle.speed_offset_m_s = '2' must be a number",
+        ),
+        (
+            ('[cycle]\nname = "EUDC"', '[cycle]\nname = "EUDC"\nfile = "x.csv"'),
+            "exactly one of name",
+        ),
+        (("t_s = 0.0\n", "t_s = 0.0\nrain = 1\n"), r"unknown key surface\[0\].'rain'"),
+    ],
+)
+def test_bad_scenarios_name_the_field(tmp_path, change, message):
+    old, new = change
+    assert old in GOOD
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(write(tmp_path, GOOD.replace(old, new, 1)))
+
+
+def test_more_bad_inputs(tmp_path):
+    with pytest.raises(ScenarioError, match="not valid TOML"):
+        load_scenario(write(tmp_path, "name = "))
+    with pytest.raises(ScenarioError, match="unknown scenario 'nope'"):
+        load_scenario("nope")
+    with pytest.raises(ScenarioError, match=r"missing table \[cycle\]"):
+        load_scenario(write(tmp_path, 'name = "x"\n[[surface]]\nt_s = 0.0\nname = "dry"\n'))
+    with pytest.raises(ScenarioError, match=r"no \[\[surface\]\] entries"):
+        load_scenario(write(tmp_path, 'name = "x"\n[cycle]\nname = "EUDC"\n'))
+    with pytest.raises(ScenarioError, match="unknown key 'mass'"):
+        load_scenario(write(tmp_path, GOOD + "\n[vehicle]\nmass = 1.0\n"))
+    with pytest.raises(ScenarioError, match=r"mass_kg = -1\.0 must be > 0"):
+        load_scenario(write(tmp_path, GOOD + "\n[vehicle]\nmass_kg = -1.0\n"))
+    with pytest.raises(ScenarioError, match=r"gnss_rate_hz = 30\.0 Hz gives a period"):
+        load_scenario(write(tmp_path, GOOD + "\n[sensors]\ngnss_rate_hz = 30.0\n"))
+    bad_csv = tmp_path / "c.csv"
+    bad_csv.write_text("t_s,speed_kmh\n0,0\nx,1\n")
+    text = GOOD.replace('[cycle]\nname = "EUDC"', '[cycle]\nfile = "c.csv"')
+    with pytest.raises(ScenarioError, match=r"c\.csv:3: not numbers"):
+        load_scenario(write(tmp_path, text))
+
+
+def test_ice_runs_when_allowed(tmp_path):
+    text = GOOD.replace('name = "dry"', 'name = "ice"\nallow_outside_prior = true')
+    s = load_scenario(write(tmp_path, text))
+    assert s.surfaces.surface_at(0).tyre.D == 0.1
