@@ -115,7 +115,6 @@ def run_offline(
 
     accel = 0.0
     torque = np.zeros(4)
-    driver_torque = torque
     accel_request = 0.0
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
     for k in range(n):
@@ -129,8 +128,7 @@ def run_offline(
             wheel_y.append(sensors.wheel_speeds(state.omega_rad_s))
         if t_ns % DRIVER_PERIOD_NS == 0:
             accel_request = driver.accel_request(t_s, state.speed_m_s, accel)
-            driver_torque = driver_wheel_torques(accel_request, vehicle)
-        torque = driver_torque
+            torque = driver_wheel_torques(accel_request, vehicle)
         omega_start = state.omega_rad_s
         idx = schedule.index_at(t_ns)
         surface = schedule.changes[idx].surface

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import numpy as np
@@ -46,17 +47,11 @@ def test_same_seed_same_arrays_other_seed_changes_noise_only():
     assert a.keys() == b.keys()
     for key in a:
         np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-    other = run_offline(
-        scenario.__class__(**{**_fields(scenario), "seed": scenario.seed + 1})
-    ).timeseries
+    other = run_offline(dataclasses.replace(scenario, seed=scenario.seed + 1)).timeseries
     for key in TRUE_STATE_KEYS:
         np.testing.assert_array_equal(a[key], other[key], err_msg=key)
     assert not np.array_equal(a["gnss_speed_m_s"], other["gnss_speed_m_s"])
     assert not np.array_equal(a["wheel_speed_rad_s"], other["wheel_speed_rad_s"])
-
-
-def _fields(scenario):
-    return {f: getattr(scenario, f) for f in scenario.__dataclass_fields__}
 
 
 def test_sensor_rates_and_noise_variances(eudc_mixed):
