@@ -215,6 +215,16 @@ class VehiclePlant:
         fz = np.array((0.5 * n_f, 0.5 * n_f, 0.5 * n_r, 0.5 * n_r))
         return kappa, mu_w, slope, fz
 
+    def rolling_moment_nm(self, omega_rad_s: FloatArray, fz_n: FloatArray) -> FloatArray:
+        """Rolling-resistance moment per wheel (N m): R f_rr F_z tanh(omega / omega_0)."""
+        p = self.params
+        return np.asarray(
+            p.rolling_resistance_coeff
+            * p.radius_m
+            * fz_n
+            * np.tanh(omega_rad_s / ROLLING_RESISTANCE_OMEGA_RAD_S)
+        )
+
     def wheel_jacobian(self, state: PlantState, slope: FloatArray, fz: FloatArray) -> FloatArray:
         """Stable part of d(d omega/dt)/d omega per wheel: min(0, -R^2 F_z mu' / (I_w U))."""
         p = self.params
@@ -247,13 +257,7 @@ class VehiclePlant:
         # Wheels: linearised backward Euler on I_w dw/dt = T - R Fx - M_rr, including the
         # step's known change of U (df/dU = -J (1 + kappa) / R above the slip floor,
         # -J / R below it), so that a steadily accelerating wheel is tracked without lag.
-        rolling = (
-            p.rolling_resistance_coeff
-            * radius
-            * fz
-            * np.tanh(omega / ROLLING_RESISTANCE_OMEGA_RAD_S)
-        )
-        f = (torque_nm - radius * fx - rolling) / p.inertia_kg_m2
+        f = (torque_nm - radius * fx - self.rolling_moment_nm(omega, fz)) / p.inertia_kg_m2
         jac = self.wheel_jacobian(state, slope, fz)
         above_floor = 1.0 if abs(speed) > SLIP_SPEED_FLOOR_M_S else 0.0
         df_du = -jac * (1.0 + above_floor * kappa) / radius

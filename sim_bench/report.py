@@ -22,7 +22,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import numpy.typing as npt
 
-from sim_bench.runner import KMH_PER_M_S, RunResult
+from sim_bench.cycles import KMH_PER_M_S
+from sim_bench.runner import RunResult
 
 PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
 

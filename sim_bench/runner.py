@@ -19,6 +19,7 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
+from sim_bench.cycles import KMH_PER_M_S
 from sim_bench.driver import PIDriver, driver_wheel_torques
 from sim_bench.energy import cumulative_energy_j, total_power_w, wheel_power_w
 from sim_bench.plant import DEFAULT_SUBSTEP_NS, VehiclePlant
@@ -30,7 +31,6 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Period of the driver model (ns): the ECU's default base period, 10 ms.
 DRIVER_PERIOD_NS = 10_000_000
-KMH_PER_M_S = 3.6
 
 
 @dataclass(frozen=True, slots=True)

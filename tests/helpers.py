@@ -30,7 +30,7 @@ def brake_holding_slip(
         _, mu_w, slope, fz = plant.tyre_state(state, surface)
         jac = plant.wheel_jacobian(state, slope, fz)
         omega_target = state.speed_m_s * (1.0 + kappa) / p.radius_m
-        rolling = p.rolling_resistance_coeff * p.radius_m * fz * np.tanh(state.omega_rad_s / 0.5)
+        rolling = plant.rolling_moment_nm(state.omega_rad_s, fz)
         torque = (
             p.inertia_kg_m2 * (omega_target - state.omega_rad_s) * (1.0 - h * jac) / h
             + p.radius_m * mu_w * fz
