@@ -1,63 +1,169 @@
-"""``tval-bench``: the bench's command line."""
+"""``tval-bench``: run scenarios on the bench, with the ECU on the CAN bus or without it.
+
+``tval-bench run --scenario eudc-mixed --out out/eudc-mixed`` runs the ECU in the same
+process, lock-stepped with the bench on python-can's virtual bus (deterministic, faster
+than real time), and writes timeseries.npz, summary.json, the plots and the bus log.
+Exit codes: 0 done, 2 bad input (scenario, options, DBC), 3 bus not available,
+130 interrupted (the bus log is still closed complete).
+"""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from types import FrameType
 
+from sim_bench.bus_link import ECU_MODES, BusOptions
+from sim_bench.buslog import LOG_FORMATS, LogFormatError
 from sim_bench.cycles import CycleError
+from sim_bench.nodes import BenchSetupError
 from sim_bench.report import write_run
-from sim_bench.runner import run_offline
+from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
+from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, BusOpenError
+from tval_ecu.can.dbc import DbcError, load_database
+from tval_ecu.config import EcuConfigError, load_config
+from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.vehicle import VehicleConfigError
 
-#: ECU modes of ``tval-bench run``; the CAN-connected ones arrive with the ECU runtime.
-ECU_MODES = ("none",)
+INPUT_ERRORS = (
+    ScenarioError,
+    CycleError,
+    VehicleConfigError,
+    BenchSetupError,
+    LogFormatError,
+    DbcError,
+    EcuConfigError,
+    EcuSetupError,
+)
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tval-bench", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="tval-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run a scenario on the bench and write its results")
     run.add_argument(
         "--scenario", required=True, help="built-in scenario name or path to a .toml file"
     )
+    run.add_argument("--out", type=Path, required=True, help="output folder")
     run.add_argument(
         "--ecu",
         choices=ECU_MODES,
-        default="none",
-        help="none: the driver's torques go straight to the plant (no ECU in the loop)",
+        default="internal",
+        help="internal (default): the ECU runs in this process on the bus; external: an ECU "
+        "in another process (tval-ecu) on --interface/--channel, needs --realtime; none: "
+        "no bus, the driver's torques go straight to the plant",
     )
-    run.add_argument("--out", type=Path, required=True, help="output folder")
+    run.add_argument(
+        "--interface",
+        default=DEFAULT_INTERFACE,
+        help=f"python-can interface (default: {DEFAULT_INTERFACE}; others need --realtime)",
+    )
+    run.add_argument(
+        "--channel",
+        default=DEFAULT_CHANNEL,
+        help=f"python-can channel (default: {DEFAULT_CHANNEL})",
+    )
+    run.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the bench on the wall clock and run the ECU on its own scheduler "
+        "(default: lock-step on simulated time)",
+    )
+    run.add_argument(
+        "--log",
+        type=Path,
+        default=None,
+        help=f"bus log file, format from its suffix {'/'.join(LOG_FORMATS)} "
+        "(default: OUT/bus.log; .mf4 needs asammdf)",
+    )
+    run.add_argument(
+        "--duration", type=float, default=None, help="simulate only the first S seconds"
+    )
+    run.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    run.add_argument(
+        "--ecu-config", type=Path, default=None, help="ECU configuration TOML (internal ECU)"
+    )
+    run.add_argument("--dbc", type=Path, default=None, help="DBC file (default: dbc/tval.dbc)")
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
 
+def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _run(args: argparse.Namespace) -> RunResult:
+    scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not args.duration > 0.0:
+            raise BenchSetupError(f"--duration {args.duration} must be > 0")
+        scenario = dataclasses.replace(scenario, duration_s=args.duration)
+    if args.seed is not None:
+        scenario = dataclasses.replace(scenario, seed=args.seed)
+    progress = not args.quiet and sys.stderr.isatty()
+    if args.ecu == "none":
+        if args.log is not None or args.realtime:
+            raise BenchSetupError("--ecu none has no bus: --log and --realtime need an ECU")
+        return run_offline(scenario, progress=progress)
+    config = None
+    if args.ecu_config is not None:
+        config = load_config(args.ecu_config)
+    db = load_database(args.dbc)
+    options = BusOptions(
+        ecu=args.ecu,
+        interface=args.interface,
+        channel=args.channel,
+        realtime=args.realtime,
+        log_path=args.log if args.log is not None else args.out / "bus.log",
+        ecu_config=config,
+    )
+    return run_on_bus(scenario, options, db, progress=progress)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for bad input)."""
+    """Entry point; returns the process exit code (module docstring)."""
     args = _parser().parse_args(argv)
     if args.command == "scenarios":
         print("\n".join(builtin_scenarios()))
         return 0
+    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
-        scenario = load_scenario(args.scenario)
-    except (ScenarioError, CycleError, VehicleConfigError) as exc:
+        result = _run(args)
+    except INPUT_ERRORS as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2
-    result = run_offline(scenario, progress=not args.quiet and sys.stderr.isatty())
+    except BusOpenError as exc:
+        print(f"tval-bench: error: {exc}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:
+        print("tval-bench: interrupted; the bus log was closed complete", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     files = write_run(result, args.out, plots=not args.no_plots)
     if not args.quiet:
         s = result.summary
         print(
-            f"{scenario.name}: {s['sim_s']:.1f} s simulated in {s['wall_s']:.2f} s "
-            f"({s['real_time_factor']:.0f}x real time); speed error max "
+            f"{s['scenario']} (ecu {s['ecu']}): {s['sim_s']:.1f} s simulated in "
+            f"{s['wall_s']:.2f} s ({s['real_time_factor']:.0f}x real time); speed error max "
             f"{s['speed_error_max_kmh']:.2f} km/h; mean power {s['mean_power_kw']:.2f} kW "
             f"({s['mean_power_regen_kw']:.2f} kW with regeneration)"
         )
+        bus = s.get("bus")
+        if bus is not None:
+            print(
+                f"bus: {bus['frames_logged']} frames logged to {bus['log']}; ECU cycles "
+                f"{bus.get('ecu_cycles', 'n/a')}, MCU fallback {bus['mcu_fallback_s']:.2f} s"
+            )
         print(f"wrote {len(files)} files to {args.out}")
     return 0
 

@@ -18,26 +18,21 @@ paper's gains are kept as the default. (The other reading, a PI on the speed err
 kI = 15 1/s^2, has a damping ratio of kP / (2 sqrt(kI)) = 0.0013 and rings: it does not
 track.)
 
-Wheel torques: the acceleration request becomes a total wheel torque
-T = (m + 4 I_w / R^2) a_req R. Driving (T >= 0) is front-wheel drive, half to each front
-wheel. Braking is split between the axles by their normal loads under the requested
-deceleration, N_f / (N_f + N_r) with N_f = m (g b - a_req h) / l. Each wheel torque is
-clamped to the vehicle's drive and brake limits. Regeneration (efficiency in the vehicle
-file, 0.7) changes the energy account only (:mod:`sim_bench.energy`), not the torques.
+Wheel torques: the driver's request is turned into wheel torques by the ECU's allocation,
+:func:`tval_ecu.core.allocation.driver_wheel_torques` (front-wheel drive, load-split
+braking), which the bench applies directly with ``--ecu none`` and the motor controller
+uses for its own fallback. Regeneration (efficiency in the vehicle file, 0.7) changes the
+energy account only (:mod:`sim_bench.energy`), not the torques.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
-import numpy as np
-import numpy.typing as npt
-
 from sim_bench.cycles import DriveCycle
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
-FloatArray = npt.NDArray[np.float64]
+#: Period of the driver model (ns): the ECU's default base period, 10 ms.
+DRIVER_PERIOD_NS = 10_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,28 +70,3 @@ class PIDriver:
         integral = (self.cycle.speed_at(t_s) - speed_m_s) - self._e0
         a_req = g.kp * e_a + g.ki_1_s * integral
         return min(max(a_req, g.accel_min_m_s2), g.accel_max_m_s2)
-
-
-def driver_wheel_torques(accel_request_m_s2: float, params: VehicleParams) -> FloatArray:
-    r"""Driver's wheel torques (N m, FL FR RL RR) for an acceleration request.
-
-    .. math::
-
-        T = (m + 4 I_w / R^2)\, a_{req} R;\quad
-        T \ge 0: T_{FL} = T_{FR} = T/2;\quad
-        T < 0: T_{f} = \tfrac{T}{2} \frac{N_f}{N_f + N_r},\
-               T_{r} = \tfrac{T}{2} \frac{N_r}{N_f + N_r}
-    """
-    if not math.isfinite(accel_request_m_s2):
-        raise ValueError(f"acceleration request {accel_request_m_s2!r} must be finite")
-    p = params
-    m_eff = p.mass_kg + 4.0 * p.inertia_kg_m2 / (p.radius_m * p.radius_m)
-    total = m_eff * accel_request_m_s2 * p.radius_m
-    if total >= 0.0:
-        front = min(0.5 * total, p.max_drive_torque_nm)
-        return np.array((front, front, 0.0, 0.0))
-    n_f = p.mass_kg * (GRAVITY_M_S2 * p.cog_to_rear_axle_m - accel_request_m_s2 * p.cog_height_m)
-    share_f = min(max(n_f / (p.mass_kg * GRAVITY_M_S2 * p.wheelbase_m), 0.0), 1.0)
-    front = max(0.5 * total * share_f, -p.max_brake_torque_nm)
-    rear = max(0.5 * total * (1.0 - share_f), -p.max_brake_torque_nm)
-    return np.array((front, front, rear, rear))

@@ -1,15 +1,19 @@
-"""Offline bench run: plant, road, driver and sensors in lock-step, with no ECU in the loop.
+"""Bench runs: plant, road, driver and sensors in lock-step, with or without the ECU.
 
-With ``--ecu none`` the driver's wheel torques go straight to the plant. Time is an
-integer nanosecond counter advanced by a fixed tick (the greatest common divisor of the
-driver period and the sensor periods); the plant integrates each tick in sub-steps.
-Everything random comes from generators spawned from the scenario's seed, one per
-sensor, so the same scenario and seed give identical arrays, and another seed changes
-the sensor noise only (the driver perceives the true motion).
+With ``--ecu none`` (:func:`run_offline`) the driver's wheel torques go straight to the
+plant. With an ECU (:func:`run_on_bus`) the sensors and the driver reach it only as CAN
+frames, and the plant gets the torques the motor controller applies
+(:mod:`sim_bench.bus_link`). Time is an integer nanosecond counter advanced by a fixed
+tick (the greatest common divisor of the driver period and the sensor periods); the
+plant integrates each tick in sub-steps. Everything random comes from generators spawned
+from the scenario's seed, one per sensor, so the same scenario and seed give identical
+arrays, and another seed changes the sensor noise only (the driver perceives the true
+motion). The ECU never sees the bench's truth.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -19,18 +23,18 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
+from sim_bench.bus_link import BusLink, BusOptions, TickInputs
 from sim_bench.cycles import KMH_PER_M_S
-from sim_bench.driver import PIDriver, driver_wheel_torques
+from sim_bench.driver import DRIVER_PERIOD_NS, PIDriver
 from sim_bench.energy import cumulative_energy_j, total_power_w, wheel_power_w
 from sim_bench.plant import DEFAULT_SUBSTEP_NS, VehiclePlant
 from sim_bench.scenario import Scenario
 from sim_bench.sensors import NS_PER_S, SensorModel
 from sim_bench.surfaces import RAIN_SENSOR_STATES
+from tval_ecu.can.dbc import CanDatabase, load_database
+from tval_ecu.core.allocation import driver_wheel_torques
 
 FloatArray = npt.NDArray[np.float64]
-
-#: Period of the driver model (ns): the ECU's default base period, 10 ms.
-DRIVER_PERIOD_NS = 10_000_000
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +70,46 @@ def run_offline(
     RunResult
         Time series and summary (see :mod:`sim_bench.report` for the file layout).
     """
+    return _simulate(scenario, substep_ns, progress, None)
+
+
+def run_on_bus(
+    scenario: Scenario,
+    options: BusOptions,
+    db: CanDatabase | None = None,
+    substep_ns: int = DEFAULT_SUBSTEP_NS,
+    progress: bool = False,
+) -> RunResult:
+    """Run a scenario with the ECU in the loop over CAN (``--ecu internal|external``).
+
+    Parameters
+    ----------
+    scenario
+        The checked scenario.
+    options
+        ECU mode, bus, timing, log file and injected faults.
+    db
+        Compiled DBC (default: :func:`~tval_ecu.can.dbc.load_database`).
+    substep_ns, progress
+        As for :func:`run_offline`.
+
+    Returns
+    -------
+    RunResult
+        As :func:`run_offline`, plus the motor controller's record (``torque_driver_nm``,
+        ``mcu_fallback``, ``ecu_mode``) and the bus figures under ``summary["bus"]``.
+    """
+    return _simulate(
+        scenario, substep_ns, progress, (options, db if db is not None else load_database())
+    )
+
+
+def _simulate(
+    scenario: Scenario,
+    substep_ns: int,
+    progress: bool,
+    bus: tuple[BusOptions, CanDatabase] | None,
+) -> RunResult:
     wall0 = time.perf_counter()
     vehicle = scenario.vehicle
     plant = VehiclePlant(vehicle, substep_ns)
@@ -115,53 +159,75 @@ def run_offline(
 
     accel = 0.0
     torque = np.zeros(4)
+    driver_torque = np.zeros(4)
     accel_request = 0.0
+    link: BusLink | None = None
+    if bus is not None:
+        rec_w["torque_driver_nm"] = np.empty((n, 4))
+        mcu_fallback = np.empty(n, dtype=np.int8)
+        ecu_mode = np.empty(n, dtype=np.int8)
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
-    for k in range(n):
-        t_ns = k * tick_ns
-        t_s = t_ns / NS_PER_S
-        if sensors.gnss_due(t_ns):
-            gnss_t.append(t_s)
-            gnss_y.append(sensors.gnss_speed(state.speed_m_s))
-        if sensors.wheel_speeds_due(t_ns):
-            wheel_t.append(t_s)
-            wheel_y.append(sensors.wheel_speeds(state.omega_rad_s))
-        if t_ns % DRIVER_PERIOD_NS == 0:
-            accel_request = driver.accel_request(t_s, state.speed_m_s, accel)
-            torque = driver_wheel_torques(accel_request, vehicle)
-        omega_start = state.omega_rad_s
-        idx = schedule.index_at(t_ns)
-        surface = schedule.changes[idx].surface
-        out = plant.advance(state, torque, surface.tyre, tick_ns)
-        accel = out.accel_m_s2
+    with contextlib.ExitStack() as stack:
+        if bus is not None:
+            link = stack.enter_context(BusLink(scenario, bus[1], bus[0], tick_ns))
+        for k in range(n):
+            t_ns = k * tick_ns
+            t_s = t_ns / NS_PER_S
+            gnss_meas = wheel_meas = request = None
+            if sensors.gnss_due(t_ns):
+                gnss_meas = sensors.gnss_speed(state.speed_m_s)
+                gnss_t.append(t_s)
+                gnss_y.append(gnss_meas)
+            if sensors.wheel_speeds_due(t_ns):
+                wheel_meas = sensors.wheel_speeds(state.omega_rad_s)
+                wheel_t.append(t_s)
+                wheel_y.append(wheel_meas)
+            if t_ns % DRIVER_PERIOD_NS == 0:
+                accel_request = request = driver.accel_request(t_s, state.speed_m_s, accel)
+                driver_torque = driver_wheel_torques(accel_request, vehicle)
+            if link is None:
+                torque = driver_torque
+            else:
+                tick = link.exchange(
+                    TickInputs(t_ns, gnss_meas, wheel_meas, request, schedule.rain_sensor_at(t_ns))
+                )
+                torque = tick.torque_nm
+                rec_w["torque_driver_nm"][k] = driver_torque
+                mcu_fallback[k] = tick.mcu_fallback
+                ecu_mode[k] = tick.ecu_mode
+            omega_start = state.omega_rad_s
+            idx = schedule.index_at(t_ns)
+            surface = schedule.changes[idx].surface
+            out = plant.advance(state, torque, surface.tyre, tick_ns)
+            accel = out.accel_m_s2
 
-        t_end_ns = t_ns + tick_ns
-        t_end_s = t_end_ns / NS_PER_S
-        rec_f["t_s"][k] = t_end_s
-        rec_f["speed_m_s"][k] = state.speed_m_s
-        rec_f["speed_ref_m_s"][k] = cycle.speed_at(t_end_s)
-        rec_f["accel_m_s2"][k] = accel
-        rec_f["accel_request_m_s2"][k] = accel_request
-        rec_f["position_m"][k] = state.position_m
-        rec_f["heave_m"][k] = state.heave_m
-        rec_f["pitch_rad"][k] = state.pitch_rad
-        tyre = surface.tyre
-        rec_f["surface_B"][k] = tyre.B
-        rec_f["surface_C"][k] = tyre.C
-        rec_f["surface_D"][k] = tyre.D
-        rec_f["surface_E"][k] = tyre.E
-        rec_w["omega_rad_s"][k] = state.omega_rad_s
-        rec_w["slip"][k] = out.slip
-        rec_w["mu"][k] = out.mu
-        rec_w["fx_n"][k] = out.fx_n
-        rec_w["fz_n"][k] = out.fz_n
-        rec_w["torque_nm"][k] = torque
-        # Torque is held over the tick; the mean of the start and end spins gives its power.
-        wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
-        surface_index[k] = idx
-        rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
-        if k % 256 == 0:
-            bar.update(min(256, n - k))
+            t_end_ns = t_ns + tick_ns
+            t_end_s = t_end_ns / NS_PER_S
+            rec_f["t_s"][k] = t_end_s
+            rec_f["speed_m_s"][k] = state.speed_m_s
+            rec_f["speed_ref_m_s"][k] = cycle.speed_at(t_end_s)
+            rec_f["accel_m_s2"][k] = accel
+            rec_f["accel_request_m_s2"][k] = accel_request
+            rec_f["position_m"][k] = state.position_m
+            rec_f["heave_m"][k] = state.heave_m
+            rec_f["pitch_rad"][k] = state.pitch_rad
+            tyre = surface.tyre
+            rec_f["surface_B"][k] = tyre.B
+            rec_f["surface_C"][k] = tyre.C
+            rec_f["surface_D"][k] = tyre.D
+            rec_f["surface_E"][k] = tyre.E
+            rec_w["omega_rad_s"][k] = state.omega_rad_s
+            rec_w["slip"][k] = out.slip
+            rec_w["mu"][k] = out.mu
+            rec_w["fx_n"][k] = out.fx_n
+            rec_w["fz_n"][k] = out.fz_n
+            rec_w["torque_nm"][k] = torque
+            # Torque is held over the tick; the mean of the start and end spins gives its power.
+            wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
+            surface_index[k] = idx
+            rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
+            if k % 256 == 0:
+                bar.update(min(256, n - k))
     bar.close()
     sim_wall_s = time.perf_counter() - wall0
 
@@ -188,6 +254,9 @@ def run_offline(
     ts["gnss_speed_m_s"] = np.array(gnss_y)
     ts["wheel_speed_t_s"] = np.array(wheel_t)
     ts["wheel_speed_rad_s"] = np.array(wheel_y).reshape(-1, 4)
+    if link is not None:
+        ts["mcu_fallback"] = mcu_fallback
+        ts["ecu_mode"] = ecu_mode
 
     err_kmh = (ts["speed_m_s"] - ts["speed_ref_m_s"]) * KMH_PER_M_S
     duration = float(t[-1])
@@ -195,7 +264,7 @@ def run_offline(
         "scenario": scenario.name,
         "source": scenario.source,
         "seed": scenario.seed,
-        "ecu": "none",
+        "ecu": "none" if bus is None else bus[0].ecu,
         "vehicle": vehicle.label,
         "wall_s": sim_wall_s,
         "sim_s": duration,
@@ -213,4 +282,6 @@ def run_offline(
         "gnss_samples": len(gnss_t),
         "wheel_speed_samples": len(wheel_t),
     }
+    if link is not None:
+        summary["bus"] = link.summary()
     return RunResult(ts, summary)

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from sim_bench.cli import main as bench_main
-from sim_bench.driver import driver_wheel_torques
 from sim_bench.energy import cumulative_energy_j, total_power_w
 from sim_bench.runner import run_offline
 from sim_bench.scenario import load_scenario
+from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
 
 VEHICLE = load_vehicle()

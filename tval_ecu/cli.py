@@ -1,7 +1,8 @@
-"""``tval-ecu``: the ECU's command line.
+"""``tval-ecu``: run the torque-vectoring ECU on a CAN bus, or check its configuration.
 
-For now it checks and shows the configuration the ECU would run with; the CAN runtime
-(``tval-ecu --interface ... --channel ...``) arrives with the CAN/runtime issue.
+``tval-ecu --interface socketcan --channel vcan0`` runs the ECU in real time on the
+wall clock until Ctrl-C, SIGTERM or ``--duration``; ``tval-ecu params`` prints the vehicle
+data it would use. Exit codes: 0 done, 2 bad configuration or DBC, 3 bus not available.
 """
 
 from __future__ import annotations
@@ -9,17 +10,54 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
+from types import FrameType
 
+from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, BusOpenError
+from tval_ecu.can.dbc import DbcError, load_database
+from tval_ecu.config import EcuConfigError, load_config
 from tval_ecu.core.prior import PRIOR_BOX
+from tval_ecu.runtime.app import EcuSetupError
+from tval_ecu.runtime.realtime import run_ecu_realtime
 from tval_ecu.vehicle import VehicleConfigError, load_vehicle
+
+NS_PER_S = 1_000_000_000
 
 
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="tval-ecu", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = argparse.ArgumentParser(
+        prog="tval-ecu",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--interface",
+        default=DEFAULT_INTERFACE,
+        help=f"python-can interface, e.g. socketcan or virtual (default: {DEFAULT_INTERFACE})",
+    )
+    parser.add_argument(
+        "--channel",
+        default=DEFAULT_CHANNEL,
+        help=f"python-can channel, e.g. vcan0 (default: {DEFAULT_CHANNEL})",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        help="ECU configuration TOML (see tval_ecu/config.py; default: built-in values)",
+    )
+    parser.add_argument(
+        "--dbc",
+        type=Path,
+        default=None,
+        help="DBC file (default: the config's, then $TVAL_DBC, then dbc/tval.dbc)",
+    )
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    sub = parser.add_subparsers(dest="command", required=False)
     params = sub.add_parser(
         "params", help="load and check a vehicle data file; print it with derived figures as JSON"
     )
@@ -29,11 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code (2 for a bad configuration)."""
-    args = _parser().parse_args(argv)
+def _params(vehicle_path: Path | None) -> int:
     try:
-        vehicle = load_vehicle(args.vehicle)
+        vehicle = load_vehicle(vehicle_path)
     except VehicleConfigError as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
@@ -49,6 +85,61 @@ def main(argv: Sequence[str] | None = None) -> int:
         "prior_box": dict(PRIOR_BOX),
     }
     print(json.dumps(report, indent=2))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = _parser().parse_args(argv)
+    if args.command == "params":
+        return _params(args.vehicle)
+    if args.duration is not None and not args.duration > 0:
+        print("tval-ecu: error: --duration must be > 0", file=sys.stderr)
+        return 2
+    try:
+        config = load_config(args.config)
+        db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
+    except (EcuConfigError, DbcError) as exc:
+        print(f"tval-ecu: error: {exc}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    duration_ns = None if args.duration is None else round(args.duration * NS_PER_S)
+    print(
+        f"tval-ecu: running on {args.interface}:{args.channel}, period "
+        f"{config.period_ns / 1e6:g} ms (Ctrl-C to stop)",
+        file=sys.stderr,
+    )
+    try:
+        result = run_ecu_realtime(db, config, args.interface, args.channel, stop, duration_ns)
+    except BusOpenError as exc:
+        print(f"tval-ecu: error: {exc}", file=sys.stderr)
+        return 3
+    except EcuSetupError as exc:
+        print(f"tval-ecu: error: {exc}", file=sys.stderr)
+        return 2
+    c = result.counters
+    print(
+        json.dumps(
+            {
+                "cycles": result.loop.cycles,
+                "overruns": result.loop.overruns,
+                "missed_deadlines": result.loop.missed_deadlines,
+                "frames_received": c.frames_received,
+                "frames_sent": c.frames_sent,
+                "send_errors": c.send_errors,
+                "rx_fault_count": result.rx_fault_count,
+                "unknown_frames": result.unknown_frames,
+                "cycle_wall_us_max": c.cycle_wall_ns_max / 1e3,
+            }
+        )
+    )
     return 0
 
 

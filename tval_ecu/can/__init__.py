@@ -1,0 +1,1 @@
+"""CAN layer: the DBC codec, end-to-end protection, the receive monitor and bus access."""

@@ -1,0 +1,68 @@
+"""Bus access through python-can, so any python-can interface works.
+
+``open_bus`` is the one place a bus is created. The ECU and the bench receive without
+blocking (``recv(timeout=0.0)``) inside their cycles; ``drain`` takes what has arrived,
+up to a per-cycle limit so a flooded bus cannot stretch a cycle without bound.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import can
+
+#: Interface and channel of the embedded default bus: python-can's in-process virtual bus.
+DEFAULT_INTERFACE = "virtual"
+DEFAULT_CHANNEL = "tval"
+
+
+class BusOpenError(RuntimeError):
+    """The bus could not be opened (interface missing, channel down, bad arguments)."""
+
+
+def open_bus(
+    interface: str = DEFAULT_INTERFACE,
+    channel: str = DEFAULT_CHANNEL,
+    *,
+    receive_own_messages: bool = False,
+    **kwargs: Any,
+) -> can.BusABC:
+    """Open a python-can bus (``can.Bus(interface=..., channel=...)``).
+
+    On the virtual interface, timestamps set by the sender are preserved, so frames
+    carry the sender's (possibly simulated) clock.
+
+    Raises
+    ------
+    BusOpenError
+        python-can could not open the bus; the message names interface and channel.
+    """
+    if interface == "virtual":
+        kwargs.setdefault("preserve_timestamps", True)
+    try:
+        return can.Bus(
+            interface=interface,
+            channel=channel,
+            receive_own_messages=receive_own_messages,
+            **kwargs,
+        )
+    except (can.CanError, OSError, ImportError, ValueError, NotImplementedError) as exc:
+        raise BusOpenError(
+            f"cannot open CAN bus interface={interface!r} channel={channel!r}: {exc}"
+        ) from exc
+
+
+def drain(bus: can.BusABC, max_frames: int) -> tuple[list[can.Message], bool]:
+    """Frames received so far, without blocking; and whether ``max_frames`` cut it short."""
+    frames: list[can.Message] = []
+    while len(frames) < max_frames:
+        msg = bus.recv(timeout=0.0)
+        if msg is None:
+            return frames, False
+        frames.append(msg)
+    return frames, True
+
+
+def is_special(msg: can.Message) -> bool:
+    """Error, remote and CAN FD frames: not part of tval's classic-CAN data traffic."""
+    return bool(msg.is_error_frame or msg.is_remote_frame or msg.is_fd)

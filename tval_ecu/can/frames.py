@@ -1,0 +1,256 @@
+"""Typed messages to DBC signals and back, one pair of functions per message.
+
+The step sees :mod:`tval_ecu.core.messages` types with units in their field names; the
+codec sees DBC signal dictionaries. These functions are the only place where the two
+meet, so a renamed signal shows up here and nowhere else.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from tval_ecu.can.dbc import DecodedValue, SignalValue
+from tval_ecu.core.messages import (
+    DriverDemand,
+    GnssSpeed,
+    McuStatus,
+    Mode,
+    RainLight,
+    TorqueCommand,
+    TvalDiag,
+    TvalEstimate,
+    TvalSafety,
+    TvalStatus,
+    WheelSpeeds,
+)
+
+Signals = Mapping[str, DecodedValue]
+
+#: Wheel order on the bus and in every torque/speed tuple.
+WHEELS = ("FL", "FR", "RL", "RR")
+
+#: Raw-value names of ``RAIN_LIGHT.SURFACE_STATE`` (DBC value table ``SurfaceState``).
+SURFACE_STATES = ("dry", "rain", "snow")
+
+#: Name of ``TVAL_SAFETY.V_CRIT``'s entry for "no critical speed" (understeering car).
+V_CRIT_UNLIMITED = "UNLIMITED"
+
+
+def _num(signals: Signals, name: str) -> float:
+    value = signals[name]
+    if not isinstance(value, float):
+        raise ValueError(f"signal {name} is {value!r}, not a number")
+    return value
+
+
+def _opt(signals: Signals, name: str) -> float | None:
+    value = signals[name]
+    if isinstance(value, str):
+        raise ValueError(f"signal {name} is {value!r}, not a number or SNA")
+    return value
+
+
+def _flag(signals: Signals, name: str) -> bool:
+    return _num(signals, name) >= 0.5
+
+
+# --- bench -> ECU ------------------------------------------------------------------------
+
+
+def wheel_speeds_signals(msg: WheelSpeeds) -> dict[str, SignalValue]:
+    """Signals of ``WHEEL_SPEEDS``."""
+    return {f"WHEEL_SPEED_{w}": v for w, v in zip(WHEELS, msg.omega_rad_s, strict=True)}
+
+
+def wheel_speeds_from(signals: Signals) -> WheelSpeeds:
+    """``WHEEL_SPEEDS`` to :class:`WheelSpeeds`."""
+    fl, fr, rl, rr = (_num(signals, f"WHEEL_SPEED_{w}") for w in WHEELS)
+    return WheelSpeeds((fl, fr, rl, rr))
+
+
+def gnss_signals(msg: GnssSpeed) -> dict[str, SignalValue]:
+    """Signals of ``GNSS_SPEED``."""
+    return {"SPEED": msg.speed_m_s, "SPEED_VALID": int(msg.speed_valid)}
+
+
+def gnss_from(signals: Signals) -> GnssSpeed:
+    """``GNSS_SPEED`` to :class:`GnssSpeed`."""
+    return GnssSpeed(_num(signals, "SPEED"), _flag(signals, "SPEED_VALID"))
+
+
+def driver_demand_signals(msg: DriverDemand) -> dict[str, SignalValue]:
+    """Signals of ``DRIVER_DEMAND``."""
+    return {
+        "ACCEL_REQUEST": msg.accel_request_m_s2,
+        "ACCEL_REQUEST_VALID": int(msg.accel_request_valid),
+        "BRAKE_PEDAL_PRESSED": int(msg.brake_pedal_pressed),
+        "ACCEL_PEDAL_PRESSED": int(msg.accel_pedal_pressed),
+        "ACCEL_PEDAL_POSITION": msg.accel_pedal_position_pct,
+    }
+
+
+def driver_demand_from(signals: Signals) -> DriverDemand:
+    """``DRIVER_DEMAND`` to :class:`DriverDemand`."""
+    return DriverDemand(
+        accel_request_m_s2=_num(signals, "ACCEL_REQUEST"),
+        accel_request_valid=_flag(signals, "ACCEL_REQUEST_VALID"),
+        brake_pedal_pressed=_flag(signals, "BRAKE_PEDAL_PRESSED"),
+        accel_pedal_pressed=_flag(signals, "ACCEL_PEDAL_PRESSED"),
+        accel_pedal_position_pct=_num(signals, "ACCEL_PEDAL_POSITION"),
+    )
+
+
+def rain_light_signals(msg: RainLight) -> dict[str, SignalValue]:
+    """Signals of ``RAIN_LIGHT`` (surface state by value-table name, None for SNA)."""
+    return {"SURFACE_STATE": msg.surface_state, "RAIN_INTENSITY": msg.rain_intensity_pct}
+
+
+def rain_light_from(signals: Signals) -> RainLight:
+    """``RAIN_LIGHT`` to :class:`RainLight`."""
+    raw = _opt(signals, "SURFACE_STATE")
+    state = None if raw is None else SURFACE_STATES[round(raw)]
+    return RainLight(state, _num(signals, "RAIN_INTENSITY"))
+
+
+def mcu_status_signals(msg: McuStatus) -> dict[str, SignalValue]:
+    """Signals of ``MCU_STATUS``."""
+    return {
+        "TORQUE_SOURCE": int(msg.driver_fallback),
+        "CMD_TIMEOUT": int(msg.cmd_timeout),
+        "CMD_REJECT_COUNT": min(msg.cmd_reject_count, 0xFFFF),
+    }
+
+
+def mcu_status_from(signals: Signals) -> McuStatus:
+    """``MCU_STATUS`` to :class:`McuStatus`."""
+    return McuStatus(
+        driver_fallback=_flag(signals, "TORQUE_SOURCE"),
+        cmd_timeout=_flag(signals, "CMD_TIMEOUT"),
+        cmd_reject_count=round(_num(signals, "CMD_REJECT_COUNT")),
+    )
+
+
+# --- ECU -> bench ------------------------------------------------------------------------
+
+
+def torque_cmd_signals(msg: TorqueCommand) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_TORQUE_CMD``."""
+    return {f"TORQUE_{w}": v for w, v in zip(WHEELS, msg.torque_nm, strict=True)}
+
+
+def torque_cmd_from(signals: Signals) -> TorqueCommand:
+    """``TVAL_TORQUE_CMD`` to :class:`TorqueCommand`."""
+    fl, fr, rl, rr = (_num(signals, f"TORQUE_{w}") for w in WHEELS)
+    return TorqueCommand((fl, fr, rl, rr))
+
+
+_STATUS_FLAGS = (
+    ("REQ_ENERGY", "req_energy"),
+    ("REQ_STABILITY", "req_stability"),
+    ("REQ_AVAILABILITY", "req_availability"),
+    ("REQ_ACTIVE", "req_active"),
+    ("FAULT_WHEEL_SPEEDS", "fault_wheel_speeds"),
+    ("FAULT_GNSS", "fault_gnss"),
+    ("FAULT_DRIVER_DEMAND", "fault_driver_demand"),
+    ("FAULT_RAIN_LIGHT", "fault_rain_light"),
+    ("FAULT_OVERRUN", "fault_overrun"),
+    ("FAULT_ESTIMATOR", "fault_estimator"),
+)
+
+
+def status_signals(msg: TvalStatus) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_STATUS``."""
+    out: dict[str, SignalValue] = {"MODE": int(msg.mode), "BLEND_WEIGHT": msg.blend_weight}
+    for sig, field in _STATUS_FLAGS:
+        out[sig] = int(getattr(msg, field))
+    return out
+
+
+def status_from(signals: Signals) -> TvalStatus:
+    """``TVAL_STATUS`` to :class:`TvalStatus`."""
+    flags: dict[str, Any] = {field: _flag(signals, sig) for sig, field in _STATUS_FLAGS}
+    return TvalStatus(
+        mode=Mode(round(_num(signals, "MODE"))),
+        blend_weight=_num(signals, "BLEND_WEIGHT"),
+        **flags,
+    )
+
+
+def estimate_signals(msg: TvalEstimate) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_ESTIMATE`` (None values go out as SNA)."""
+    return {
+        "ESTIMATE_VALID": int(msg.valid),
+        "MU_FRONT": msg.mu_front,
+        "MU_REAR": msg.mu_rear,
+        "PEAK_MU": msg.peak_mu,
+        "PEAK_MU_STD": msg.peak_mu_std,
+        "FMAX_REAR_STD": msg.fmax_rear_std_n,
+    }
+
+
+def estimate_from(signals: Signals) -> TvalEstimate:
+    """``TVAL_ESTIMATE`` to :class:`TvalEstimate`."""
+    return TvalEstimate(
+        valid=_flag(signals, "ESTIMATE_VALID"),
+        mu_front=_opt(signals, "MU_FRONT"),
+        mu_rear=_opt(signals, "MU_REAR"),
+        peak_mu=_opt(signals, "PEAK_MU"),
+        peak_mu_std=_opt(signals, "PEAK_MU_STD"),
+        fmax_rear_std_n=_opt(signals, "FMAX_REAR_STD"),
+    )
+
+
+def safety_signals(msg: TvalSafety) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_SAFETY`` (an infinite critical speed goes out as UNLIMITED)."""
+    v_crit: SignalValue = msg.v_crit_m_s
+    if v_crit is not None and v_crit == float("inf"):
+        v_crit = V_CRIT_UNLIMITED
+    return {
+        "SAFETY_VALID": int(msg.valid),
+        "V_CRIT": v_crit,
+        "K_US": msg.k_us,
+        "STOP_DIST_MIN": msg.stop_dist_min_m,
+    }
+
+
+def safety_from(signals: Signals) -> TvalSafety:
+    """``TVAL_SAFETY`` to :class:`TvalSafety` (UNLIMITED decodes to infinity)."""
+    raw = signals["V_CRIT"]
+    v_crit = float("inf") if raw == V_CRIT_UNLIMITED else _opt(signals, "V_CRIT")
+    return TvalSafety(
+        valid=_flag(signals, "SAFETY_VALID"),
+        v_crit_m_s=v_crit,
+        k_us=_opt(signals, "K_US"),
+        stop_dist_min_m=_opt(signals, "STOP_DIST_MIN"),
+    )
+
+
+def diag_signals(msg: TvalDiag) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_DIAG`` (counts saturate at the 16-bit maximum)."""
+    return {
+        "STEP_TIME_US": min(max(msg.step_time_us, 0), 0xFFFF),
+        "OVERRUN_COUNT": min(msg.overrun_count, 0xFFFF),
+        "ESS": None if msg.ess is None else min(max(msg.ess, 0.0), 0xFFFE),
+        "RX_FAULT_COUNT": min(msg.rx_fault_count, 0xFFFF),
+    }
+
+
+def diag_from(signals: Signals) -> TvalDiag:
+    """``TVAL_DIAG`` to :class:`TvalDiag`."""
+    return TvalDiag(
+        step_time_us=round(_num(signals, "STEP_TIME_US")),
+        overrun_count=round(_num(signals, "OVERRUN_COUNT")),
+        ess=_opt(signals, "ESS"),
+        rx_fault_count=round(_num(signals, "RX_FAULT_COUNT")),
+    )
+
+
+#: Decoders of the messages the ECU receives, by DBC message name.
+ECU_RX_DECODERS: dict[str, Callable[[Signals], object]] = {
+    "WHEEL_SPEEDS": wheel_speeds_from,
+    "GNSS_SPEED": gnss_from,
+    "DRIVER_DEMAND": driver_demand_from,
+    "RAIN_LIGHT": rain_light_from,
+    "MCU_STATUS": mcu_status_from,
+}

@@ -1,0 +1,160 @@
+"""ECU configuration: one TOML file (``tval-ecu --config FILE``), every key optional.
+
+Tables and keys (defaults in brackets)::
+
+    vehicle = "path/to/vehicle.toml"    # [built-in sedan]; relative to this file
+    dbc = "path/to/tval.dbc"            # [dbc/tval.dbc or $TVAL_DBC]; relative to this file
+
+    [cycle]
+    period_ms = 10                      # base period; every DBC cycle time is a multiple
+    max_rx_frames = 64                  # frames taken per cycle, the rest wait
+    gc_slack_ms = 2                     # slack needed for a GC run after a cycle
+
+    [fallback]
+    hold_ms = 50                        # hold time before the ramp to the driver
+    ramp_nm_s = 2000                    # ramp rate of each wheel torque
+
+    [monitor]
+    timeout_periods = 3                 # timeout, in DBC cycle times of the message
+    max_counter_delta = 2               # alive-counter step accepted (1 = no frame lost)
+    errors_to_invalid = 2               # rejected frames in a row that invalidate
+    frames_to_recover = 3               # accepted frames in a row that re-validate
+
+Unknown tables or keys and values of the wrong type are refused with the key's name.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tval_ecu.can.monitor import MonitorParams
+from tval_ecu.core.step import EcuParams
+from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
+
+NS_PER_MS = 1_000_000
+
+
+class EcuConfigError(ValueError):
+    """An ECU configuration that cannot be used, with the offending key."""
+
+
+@dataclass(frozen=True, slots=True)
+class EcuConfig:
+    """Everything the ECU application runs with."""
+
+    step: EcuParams
+    monitor: MonitorParams = field(default_factory=MonitorParams)
+    dbc_path: Path | None = None
+    max_rx_frames: int = 64
+    gc_slack_ns: int = 2_000_000
+    source: str = "defaults"
+
+    @property
+    def period_ns(self) -> int:
+        """Base period of the ECU cycle (ns)."""
+        return self.step.period_ns
+
+
+def default_config(vehicle: VehicleParams | None = None) -> EcuConfig:
+    """The configuration used when no file is given."""
+    return EcuConfig(step=EcuParams(vehicle=vehicle if vehicle is not None else load_vehicle()))
+
+
+_KEYS: dict[str, tuple[str, ...]] = {
+    "cycle": ("period_ms", "max_rx_frames", "gc_slack_ms"),
+    "fallback": ("hold_ms", "ramp_nm_s"),
+    "monitor": ("timeout_periods", "max_counter_delta", "errors_to_invalid", "frames_to_recover"),
+}
+
+
+def _int(value: object, where: str, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise EcuConfigError(f"{where} = {value!r} must be an integer")
+    if value < minimum:
+        raise EcuConfigError(f"{where} = {value} must be >= {minimum}")
+    return value
+
+
+def _positive(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise EcuConfigError(f"{where} = {value!r} must be a number")
+    if not (math.isfinite(value) and value > 0):
+        raise EcuConfigError(f"{where} = {value!r} must be finite and > 0")
+    return float(value)
+
+
+def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConfig:
+    """Build an :class:`EcuConfig` from parsed TOML (paths relative to ``base_dir``)."""
+    allowed = {"vehicle", "dbc", *_KEYS}
+    for key in data:
+        if key not in allowed:
+            raise EcuConfigError(f"{where}: unknown entry {key!r}; allowed: {sorted(allowed)}")
+    tables: dict[str, Mapping[str, Any]] = {}
+    for table, keys in _KEYS.items():
+        section = data.get(table, {})
+        if not isinstance(section, Mapping):
+            raise EcuConfigError(f"{where}: {table} must be a table")
+        for key in section:
+            if key not in keys:
+                raise EcuConfigError(f"{where}: unknown key [{table}].{key}; allowed: {keys}")
+        tables[table] = section
+
+    paths: dict[str, Path | None] = {}
+    for key in ("vehicle", "dbc"):
+        value = data.get(key)
+        if value is not None and not isinstance(value, str):
+            raise EcuConfigError(f"{where}: {key} must be a path string")
+        paths[key] = None if value is None else base_dir / value
+    try:
+        vehicle = load_vehicle(paths["vehicle"])
+    except VehicleConfigError as exc:
+        raise EcuConfigError(f"{where}: vehicle: {exc}") from exc
+
+    cyc, fb, mon = tables["cycle"], tables["fallback"], tables["monitor"]
+    period_ms = _int(cyc.get("period_ms", 10), f"{where}: [cycle].period_ms", 1)
+    hold_ms = _int(fb.get("hold_ms", 50), f"{where}: [fallback].hold_ms", 0)
+    monitor_values = {
+        key: _int(mon[key], f"{where}: [monitor].{key}", 1)
+        for key in _KEYS["monitor"]
+        if key in mon
+    }
+    try:
+        monitor = MonitorParams(**monitor_values)
+        step = EcuParams(
+            vehicle=vehicle,
+            period_ns=period_ms * NS_PER_MS,
+            fallback_hold_ns=hold_ms * NS_PER_MS,
+            fallback_ramp_nm_s=_positive(
+                fb.get("ramp_nm_s", 2000.0), f"{where}: [fallback].ramp_nm_s"
+            ),
+        )
+    except ValueError as exc:
+        raise EcuConfigError(f"{where}: {exc}") from exc
+    return EcuConfig(
+        step=step,
+        monitor=monitor,
+        dbc_path=paths["dbc"],
+        max_rx_frames=_int(cyc.get("max_rx_frames", 64), f"{where}: [cycle].max_rx_frames", 1),
+        gc_slack_ns=_int(cyc.get("gc_slack_ms", 2), f"{where}: [cycle].gc_slack_ms", 0) * NS_PER_MS,
+        source=where,
+    )
+
+
+def load_config(path: str | Path | None) -> EcuConfig:
+    """Load an ECU configuration file; defaults when ``path`` is None."""
+    if path is None:
+        return default_config()
+    file = Path(path)
+    try:
+        with file.open("rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise EcuConfigError(f"ECU configuration {file} not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise EcuConfigError(f"{file}: not valid TOML: {exc}") from exc
+    return parse_config(data, file.parent, str(file))

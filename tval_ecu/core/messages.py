@@ -1,0 +1,196 @@
+"""Typed inputs and outputs of the ECU step: the bus messages in SI units, without CAN.
+
+Each received message reaches the step as a :class:`Received` value: the last accepted
+content (or ``None`` if none was ever accepted) and the receive monitor's debounced
+validity. Outputs are plain values; the CAN layer (:mod:`tval_ecu.can.frames`) maps both
+to DBC signals. ``None`` in an output means "not available" and goes on the bus as the
+signal's SNA raw value.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+Torques = tuple[float, float, float, float]
+"""Wheel torques (N m) in the order FL, FR, RL, RR."""
+
+
+class Mode(enum.IntEnum):
+    """Arbitration mode (value table ``TvalMode`` of ``TVAL_STATUS.MODE``)."""
+
+    INIT = 0
+    DRIVER_ONLY = 1
+    TVAL_ACTIVE = 2
+    FALLBACK_HOLD = 3
+    FALLBACK_RAMP = 4
+    NO_DRIVER_DEMAND = 5
+
+
+class RxStatus(enum.Enum):
+    """Receive state of one message, from the receive monitor."""
+
+    OK = "ok"
+    NEVER_RECEIVED = "never_received"
+    TIMEOUT = "timeout"
+    FRAME_ERRORS = "frame_errors"
+    RECOVERING = "recovering"
+
+
+@dataclass(frozen=True, slots=True)
+class Received(Generic[T]):
+    """Last accepted content of a message and whether it may be used now."""
+
+    message: T | None
+    status: RxStatus
+
+    @property
+    def valid(self) -> bool:
+        """Whether the message is fresh, intact and debounced (status OK)."""
+        return self.status is RxStatus.OK and self.message is not None
+
+
+@dataclass(frozen=True, slots=True)
+class WheelSpeeds:
+    """``WHEEL_SPEEDS``: measured wheel spin rates (rad/s), FL FR RL RR."""
+
+    omega_rad_s: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class GnssSpeed:
+    """``GNSS_SPEED``: ground speed over ground (m/s) and the receiver's validity bit."""
+
+    speed_m_s: float
+    speed_valid: bool
+
+
+@dataclass(frozen=True, slots=True)
+class DriverDemand:
+    """``DRIVER_DEMAND``: the driver's longitudinal acceleration request and pedals."""
+
+    accel_request_m_s2: float
+    accel_request_valid: bool
+    brake_pedal_pressed: bool
+    accel_pedal_pressed: bool
+    accel_pedal_position_pct: float
+
+
+@dataclass(frozen=True, slots=True)
+class RainLight:
+    """``RAIN_LIGHT``: the rain/light sensor's surface state (None: SNA) and intensity."""
+
+    surface_state: str | None
+    rain_intensity_pct: float
+
+
+@dataclass(frozen=True, slots=True)
+class McuStatus:
+    """``MCU_STATUS``: which torques the motor controller applies."""
+
+    driver_fallback: bool
+    cmd_timeout: bool
+    cmd_reject_count: int
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeHealth:
+    """What the runtime knows about itself, passed into the step for ``TVAL_DIAG``."""
+
+    step_time_us: int
+    overrun_count: int
+    overrun_last_cycle: bool
+    rx_fault_count: int
+
+
+@dataclass(frozen=True, slots=True)
+class EcuInputs:
+    """Everything one cycle of the step sees: time, monitored messages, runtime health."""
+
+    t_ns: int
+    wheel_speeds: Received[WheelSpeeds]
+    gnss: Received[GnssSpeed]
+    driver: Received[DriverDemand]
+    rain_light: Received[RainLight]
+    health: RuntimeHealth
+
+
+@dataclass(frozen=True, slots=True)
+class TorqueCommand:
+    """``TVAL_TORQUE_CMD``: wheel torques requested from the motor controller."""
+
+    torque_nm: Torques
+
+
+@dataclass(frozen=True, slots=True)
+class TvalStatus:
+    """``TVAL_STATUS``: mode, blend weight w1, regulation requests and input faults."""
+
+    mode: Mode
+    blend_weight: float
+    req_energy: bool
+    req_stability: bool
+    req_availability: bool
+    req_active: bool
+    fault_wheel_speeds: bool
+    fault_gnss: bool
+    fault_driver_demand: bool
+    fault_rain_light: bool
+    fault_overrun: bool
+    fault_estimator: bool
+
+
+@dataclass(frozen=True, slots=True)
+class TvalEstimate:
+    """``TVAL_ESTIMATE``: friction estimates; all None while ``valid`` is False."""
+
+    valid: bool
+    mu_front: float | None
+    mu_rear: float | None
+    peak_mu: float | None
+    peak_mu_std: float | None
+    fmax_rear_std_n: float | None
+
+    @classmethod
+    def not_available(cls) -> TvalEstimate:
+        """The estimate sent while no estimator runs: invalid, every value SNA."""
+        return cls(False, None, None, None, None, None)
+
+
+@dataclass(frozen=True, slots=True)
+class TvalSafety:
+    """``TVAL_SAFETY``: critical speed (inf: none), K_us, minimum stopping distance."""
+
+    valid: bool
+    v_crit_m_s: float | None
+    k_us: float | None
+    stop_dist_min_m: float | None
+
+    @classmethod
+    def not_available(cls) -> TvalSafety:
+        """The safety figures sent while no estimator runs: invalid, every value SNA."""
+        return cls(False, None, None, None)
+
+
+@dataclass(frozen=True, slots=True)
+class TvalDiag:
+    """``TVAL_DIAG``: ECU timing and health (ESS None while no filter runs)."""
+
+    step_time_us: int
+    overrun_count: int
+    ess: float | None
+    rx_fault_count: int
+
+
+@dataclass(frozen=True, slots=True)
+class EcuOutputs:
+    """Everything one cycle sends (the runtime picks which are due this cycle)."""
+
+    torque_cmd: TorqueCommand
+    status: TvalStatus
+    estimate: TvalEstimate
+    safety: TvalSafety
+    diag: TvalDiag

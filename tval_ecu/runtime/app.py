@@ -1,0 +1,209 @@
+"""The ECU application: one cycle is drain, decode and monitor, step, encode, send.
+
+:class:`EcuApp` owns the I/O around the pure :func:`~tval_ecu.core.step.ecu_step`:
+
+1. drain the frames received since the last cycle (never blocking, at most
+   ``max_rx_frames``; the rest wait for the next cycle and the backlog is counted);
+2. check each frame whole (DLC, CRC, counter, ranges) and update the receive monitor,
+   then apply the timeouts at the cycle's time;
+3. run the step on typed inputs;
+4. encode the outputs that are due this cycle (every DBC cycle time is a whole number of
+   base periods; a message is due when the cycle index is a multiple of it), alive
+   counter and CRC last, and send them.
+
+Time enters as the cycle's deadline ``t_ns`` (the scheduler's, or the bench's simulated
+clock in lock-step). The app's clock measures the step time reported on ``TVAL_DIAG``;
+on a simulated clock that is simulated time (0), so lock-step runs stay byte-identical.
+The wall-clock cost of each part (bus I/O, codec and monitor, step) is measured
+separately with ``perf_counter_ns`` for the benchmark; it never reaches the bus.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import can
+
+from tval_ecu.can import frames
+from tval_ecu.can.bus import drain, is_special
+from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
+from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
+from tval_ecu.config import EcuConfig
+from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth
+from tval_ecu.core.step import EcuState, ecu_step
+from tval_ecu.runtime.clock import Clock
+
+#: DBC node name of the ECU.
+ECU_NODE = "TVAL_ECU"
+
+_TX: tuple[tuple[str, Callable[[EcuOutputs], dict[str, SignalValue]]], ...] = (
+    ("TVAL_TORQUE_CMD", lambda o: frames.torque_cmd_signals(o.torque_cmd)),
+    ("TVAL_STATUS", lambda o: frames.status_signals(o.status)),
+    ("TVAL_ESTIMATE", lambda o: frames.estimate_signals(o.estimate)),
+    ("TVAL_SAFETY", lambda o: frames.safety_signals(o.safety)),
+    ("TVAL_DIAG", lambda o: frames.diag_signals(o.diag)),
+)
+
+
+class EcuSetupError(ValueError):
+    """The DBC and the ECU configuration do not fit together."""
+
+
+@dataclass(slots=True)
+class EcuCounters:
+    """Counts since start."""
+
+    cycles: int = 0
+    frames_received: int = 0
+    frames_sent: int = 0
+    send_errors: int = 0
+    encode_errors: int = 0
+    rx_backlog_cycles: int = 0
+    codec_wall_ns: int = 0
+    bus_io_wall_ns: int = 0
+    step_wall_ns: int = 0
+    cycle_wall_ns_max: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class _Tx:
+    codec: MessageCodec
+    every: int
+    signals: Callable[[EcuOutputs], dict[str, SignalValue]]
+
+
+class EcuApp:
+    """The ECU on a bus.
+
+    Parameters
+    ----------
+    db
+        Compiled DBC.
+    config
+        ECU configuration.
+    bus
+        Bus to receive from and send on (python-can).
+    clock
+        Clock that measures the step time (simulated in lock-step).
+    """
+
+    def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
+        self.db = db
+        self.config = config
+        self.bus = bus
+        self.clock = clock
+        self.monitor = ReceiveMonitor(db, ECU_NODE, config.monitor)
+        period = config.period_ns
+        txs = []
+        for name, fn in _TX:
+            codec = db[name]
+            if ECU_NODE not in codec.spec.senders:
+                raise EcuSetupError(f"{name} is not sent by {ECU_NODE} in {db.path}")
+            if codec.spec.cycle_ns % period:
+                raise EcuSetupError(
+                    f"{name}: cycle time {codec.spec.cycle_ns} ns is not a multiple of the "
+                    f"ECU period {period} ns"
+                )
+            txs.append(_Tx(codec, codec.spec.cycle_ns // period, fn))
+        self._tx = tuple(txs)
+        self._tx_counter = dict.fromkeys((t.codec.spec.name for t in self._tx), 0)
+        self._rx: dict[str, MessageMonitor] = {}
+        for name in frames.ECU_RX_DECODERS:
+            if name not in self.monitor.by_name:
+                raise EcuSetupError(f"{name} does not list {ECU_NODE} as a receiver in {db.path}")
+            self._rx[name] = self.monitor.by_name[name]
+        self.state = EcuState()
+        self.counters = EcuCounters()
+        self.overrun_count = 0
+        self._overrun_last = False
+        self._step_time_us = 0
+        self.last_outputs: EcuOutputs | None = None
+
+    def note_overrun(self, total: int) -> None:
+        """Tell the app that the scheduler counted an overrun (``total`` so far)."""
+        self.overrun_count = total
+        self._overrun_last = True
+
+    def _received(self, name: str) -> Received[Any]:
+        mon = self._rx[name]
+        msg = None if mon.signals is None else frames.ECU_RX_DECODERS[name](mon.signals)
+        return Received(msg, mon.status)
+
+    def cycle(self, t_ns: int) -> EcuOutputs:
+        """Run one cycle at time ``t_ns`` (module docstring); returns what was computed."""
+        start_ns = self.clock.now_ns()
+        w0 = time.perf_counter_ns()
+        rx, backlog = drain(self.bus, self.config.max_rx_frames)
+        wd = time.perf_counter_ns()
+        c = self.counters
+        c.frames_received += len(rx)
+        c.rx_backlog_cycles += backlog
+        for msg in rx:
+            self.monitor.on_frame(
+                msg.arbitration_id,
+                msg.data,
+                t_ns,
+                is_extended=msg.is_extended_id,
+                is_special=is_special(msg),
+            )
+        self.monitor.update(t_ns)
+        inputs = EcuInputs(
+            t_ns=t_ns,
+            wheel_speeds=self._received("WHEEL_SPEEDS"),
+            gnss=self._received("GNSS_SPEED"),
+            driver=self._received("DRIVER_DEMAND"),
+            rain_light=self._received("RAIN_LIGHT"),
+            health=RuntimeHealth(
+                step_time_us=self._step_time_us,
+                overrun_count=self.overrun_count,
+                overrun_last_cycle=self._overrun_last,
+                rx_fault_count=self.monitor.fault_count,
+            ),
+        )
+        w1 = time.perf_counter_ns()
+        outputs, self.state = ecu_step(inputs, self.state, self.config.step)
+        w2 = time.perf_counter_ns()
+        stamp = t_ns / 1e9
+        k = c.cycles
+        out_frames: list[can.Message] = []
+        for tx in self._tx:
+            if k % tx.every:
+                continue
+            name = tx.codec.spec.name
+            try:
+                data = tx.codec.encode(tx.signals(outputs), self._tx_counter[name])
+            except EncodeError:
+                # The step clamps every value it sends; reaching this is a bug, and the
+                # frame is withheld (the receiver times out to its fallback) rather than
+                # sent with an invented value.
+                c.encode_errors += 1
+                continue
+            self._tx_counter[name] = (self._tx_counter[name] + 1) % 16
+            out_frames.append(
+                can.Message(
+                    timestamp=stamp,
+                    arbitration_id=tx.codec.spec.frame_id,
+                    is_extended_id=False,
+                    data=data,
+                )
+            )
+        w3 = time.perf_counter_ns()
+        for frame in out_frames:
+            try:
+                self.bus.send(frame)
+                c.frames_sent += 1
+            except can.CanError:
+                c.send_errors += 1
+        w4 = time.perf_counter_ns()
+        c.codec_wall_ns += (w1 - wd) + (w3 - w2)
+        c.bus_io_wall_ns += (wd - w0) + (w4 - w3)
+        c.step_wall_ns += w2 - w1
+        c.cycle_wall_ns_max = max(c.cycle_wall_ns_max, w4 - w0)
+        c.cycles += 1
+        self._overrun_last = False
+        self._step_time_us = (self.clock.now_ns() - start_ns) // 1000
+        self.last_outputs = outputs
+        return outputs

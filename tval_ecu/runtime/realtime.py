@@ -1,0 +1,66 @@
+"""Running the ECU in real time: open the bus, run the cycle on the wall clock, stop cleanly.
+
+Used by ``tval-ecu`` and by the bench's ``--realtime`` mode (ECU in a thread). Stopping
+is cooperative: ``stop`` is checked before each cycle, so the ECU finishes the cycle it is
+in, shuts the bus down and returns its counts.
+"""
+
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+
+from tval_ecu.can.bus import open_bus
+from tval_ecu.can.dbc import CanDatabase
+from tval_ecu.config import EcuConfig
+from tval_ecu.runtime.app import EcuApp, EcuCounters
+from tval_ecu.runtime.clock import MonotonicClock
+from tval_ecu.runtime.scheduler import LoopStats, run_fixed_rate
+
+
+@dataclass(frozen=True, slots=True)
+class EcuRunResult:
+    """Counts of a real-time ECU run."""
+
+    loop: LoopStats
+    counters: EcuCounters
+    rx_fault_count: int
+    unknown_frames: int
+
+
+def run_ecu_realtime(
+    db: CanDatabase,
+    config: EcuConfig,
+    interface: str,
+    channel: str,
+    stop: threading.Event,
+    duration_ns: int | None = None,
+) -> EcuRunResult:
+    """Run the ECU on ``interface``/``channel`` until ``stop`` is set or ``duration_ns`` passes.
+
+    Raises
+    ------
+    tval_ecu.can.bus.BusOpenError
+        The bus cannot be opened.
+    """
+    clock = MonotonicClock()
+    bus = open_bus(interface, channel)
+    try:
+        app = EcuApp(db, config, bus, clock)
+        start_ns = clock.now_ns()
+        end_ns = None if duration_ns is None else start_ns + duration_ns
+
+        def should_stop() -> bool:
+            return stop.is_set() or (end_ns is not None and clock.now_ns() >= end_ns)
+
+        loop = run_fixed_rate(
+            clock,
+            config.period_ns,
+            app.cycle,
+            should_stop,
+            gc_slack_ns=config.gc_slack_ns,
+            on_overrun=lambda s: app.note_overrun(s.overruns),
+        )
+    finally:
+        bus.shutdown()
+    return EcuRunResult(loop, app.counters, app.monitor.fault_count, app.monitor.unknown_frames)
