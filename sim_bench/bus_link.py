@@ -306,12 +306,14 @@ class BusLink:
             out["ecu_rx_fault_count"] = r.rx_fault_count
             out["ecu_unknown_frames"] = r.unknown_frames
             out["ecu_overruns"] = r.loop.overruns
+        dropped = 0 if self._dropper is None else self._dropper.dropped
         if counters is not None:
             cycles = max(counters.cycles, 1)
             out.update(
                 {
                     "ecu_cycles": counters.cycles,
-                    "frames_sent_ecu": counters.frames_sent,
+                    # Frames the ECU put on the bus (injected drops never got there).
+                    "frames_sent_ecu": counters.frames_sent - dropped,
                     "ecu_send_errors": counters.send_errors,
                     "ecu_encode_errors": counters.encode_errors,
                     "ecu_codec_us_per_cycle": counters.codec_wall_ns / cycles / 1e3,
@@ -321,7 +323,9 @@ class BusLink:
                 }
             )
             if self._log is not None:
-                out["frames_lost"] = self.bench_sent + counters.frames_sent - self._log.frames
+                out["frames_lost"] = (
+                    self.bench_sent + counters.frames_sent - dropped - self._log.frames
+                )
         if self._dropper is not None:
-            out["frames_dropped_injected"] = self._dropper.dropped
+            out["frames_dropped_injected"] = dropped
         return out

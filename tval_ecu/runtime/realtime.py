@@ -36,7 +36,9 @@ def run_ecu_realtime(
     stop: threading.Event,
     duration_ns: int | None = None,
 ) -> EcuRunResult:
-    """Run the ECU on ``interface``/``channel`` until ``stop`` is set or ``duration_ns`` passes.
+    """Run the ECU on ``interface``/``channel`` until ``stop`` is set or for ``duration_ns``.
+
+    With ``duration_ns`` the ECU runs ``duration_ns // period`` cycles.
 
     Raises
     ------
@@ -47,11 +49,10 @@ def run_ecu_realtime(
     bus = open_bus(interface, channel)
     try:
         app = EcuApp(db, config, bus, clock)
-        start_ns = clock.now_ns()
-        end_ns = None if duration_ns is None else start_ns + duration_ns
+        max_cycles = None if duration_ns is None else duration_ns // config.period_ns
 
         def should_stop() -> bool:
-            return stop.is_set() or (end_ns is not None and clock.now_ns() >= end_ns)
+            return stop.is_set() or (max_cycles is not None and app.counters.cycles >= max_cycles)
 
         loop = run_fixed_rate(
             clock,

@@ -1,0 +1,266 @@
+"""The bench and the ECU on the bus: closed loop, fallbacks, logs, real time, CLIs."""
+
+import dataclasses
+import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from sim_bench.bus_link import BusOptions
+from sim_bench.buslog import FrameLog, LogFormatError
+from sim_bench.cli import main as bench_main
+from sim_bench.faults import DropWindow
+from sim_bench.nodes import BenchSetupError
+from sim_bench.runner import run_on_bus
+from sim_bench.scenario import load_scenario
+from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
+from tval_ecu.cli import main as ecu_main
+from tval_ecu.core.messages import Mode
+
+DB = load_database()
+# Typed as Any: cantools returns a union of database kinds and of decode results.
+CANTOOLS: Any = cantools.database.load_file(DEFAULT_DBC_PATH, strict=True)
+REPO = Path(__file__).resolve().parents[1]
+TICK_S = 0.01
+
+
+def read_log(path):
+    with can.LogReader(str(path)) as reader:
+        return list(reader)
+
+
+@pytest.fixture(scope="module")
+def eudc_bus(tmp_path_factory):
+    log = tmp_path_factory.mktemp("eudc") / "bus.log"
+    return run_on_bus(load_scenario("eudc-mixed"), BusOptions(log_path=log)), log
+
+
+@pytest.mark.slow
+def test_eudc_mixed_driver_only_over_can_tracks_and_the_ecu_answers_every_cycle(eudc_bus):
+    result, _ = eudc_bus
+    s, bus, ts = result.summary, result.summary["bus"], result.timeseries
+    assert s["ecu"] == "internal" and bus["timing"] == "lockstep"
+    assert s["speed_error_max_kmh"] < 2.0
+    assert bus["ecu_cycles"] == 40_000
+    assert bus["mcu_commands_accepted"] == bus["ecu_cycles"]  # one command per cycle, all taken
+    assert bus["mcu_command_rejected"] == 0 and bus["ecu_rx_fault_count"] == 0
+    assert bus["frames_lost"] == 0
+    assert bus["frames_logged"] == bus["frames_sent_bench"] + bus["frames_sent_ecu"]
+    # The MCU applies the ECU's torques except while its monitor debounces the first frames.
+    fallback = np.flatnonzero(ts["mcu_fallback"])
+    assert fallback.tolist() == [0, 1]
+    assert bus["mcu_fallback_s"] == pytest.approx(0.02)
+    # Driver-only arbitration: after the start-up ramp the ECU passes the driver through,
+    # up to the bus's quantisation (request 0.001 m/s^2, torque 0.5 N m).
+    settled = np.flatnonzero(ts["ecu_mode"] == Mode.DRIVER_ONLY)
+    assert settled[0] < 100 and np.all(ts["ecu_mode"][settled[0] :] == Mode.DRIVER_ONLY)
+    later = slice(settled[0] + 1, None)
+    np.testing.assert_allclose(ts["torque_nm"][later], ts["torque_driver_nm"][later], atol=0.6)
+
+
+def test_dropped_torque_commands_make_the_motor_controller_fall_back(tmp_path):
+    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=14.0)
+    cmd_id = DB["TVAL_TORQUE_CMD"].spec.frame_id
+    drop = DropWindow(cmd_id, 10_000_000_000, 10_500_000_000)
+    log = tmp_path / "bus.log"
+    result = run_on_bus(scenario, BusOptions(log_path=log, drops=(drop,)))
+    ts, bus = result.timeseries, result.summary["bus"]
+    assert bus["frames_dropped_injected"] == 50
+    fallback = np.flatnonzero(ts["mcu_fallback"])
+    # Last command at 9.99 s: timed out 3 periods later, at 10.02 s. Commands again from
+    # 10.50 s, but its counter jumped by 51 = 3 (mod 16) > 2: rejected, re-synchronised;
+    # then 3 good frames, valid at 10.53 s (ticks are 10 ms; 0 and 1: start-up).
+    expected = [0, 1, *range(1002, 1053)]
+    assert fallback.tolist() == expected
+    # In fallback the MCU applies the driver's torques it computes itself.
+    np.testing.assert_allclose(
+        ts["torque_nm"][1002:1053], ts["torque_driver_nm"][1002:1053], atol=0.6
+    )
+    assert result.summary["speed_error_max_kmh"] < 2.0
+    # The MCU's status frames on the bus say so.
+    mcu_id = DB["MCU_STATUS"].spec.frame_id
+    status = [
+        (round(m.timestamp / TICK_S), CANTOOLS.decode_message(mcu_id, m.data)["TORQUE_SOURCE"])
+        for m in read_log(log)
+        if m.arbitration_id == mcu_id
+    ]
+    fell_back = [k for k, source in status if source == "DRIVER_FALLBACK"]
+    assert fell_back == expected
+    assert bus["frames_logged"] == bus["frames_sent_bench"] + bus["frames_sent_ecu"]
+
+
+@pytest.fixture(scope="module")
+def short_logs(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("det")
+    scenario = load_scenario("short-mixed")
+    paths = []
+    for name, seed in (("a", scenario.seed), ("b", scenario.seed), ("c", scenario.seed + 1)):
+        path = folder / f"{name}.log"
+        run_on_bus(dataclasses.replace(scenario, seed=seed), BusOptions(log_path=path))
+        paths.append(path)
+    return paths
+
+
+def test_two_runs_with_one_seed_give_byte_identical_logs(short_logs):
+    a, b, c = (p.read_bytes() for p in short_logs)
+    assert a == b
+    assert a != c  # another seed changes the sensor noise, hence the frames
+
+
+def test_the_log_decodes_with_cantools_every_frame_with_good_counters(short_logs):
+    frames = read_log(short_logs[0])
+    counts: dict[str, int] = {}
+    last_counter: dict[str, int] = {}
+    last_t = 0.0
+    for m in frames:
+        msg = CANTOOLS.get_message_by_frame_id(m.arbitration_id)
+        decoded = msg.decode(m.data)
+        counts[msg.name] = counts.get(msg.name, 0) + 1
+        assert m.timestamp >= last_t
+        last_t = m.timestamp
+        if "COUNTER" in decoded:
+            if msg.name in last_counter:
+                assert decoded["COUNTER"] == (last_counter[msg.name] + 1) % 16, msg.name
+            last_counter[msg.name] = decoded["COUNTER"]
+    n = 4000  # 40 s at 10 ms
+    assert counts == {
+        "WHEEL_SPEEDS": n,
+        "DRIVER_DEMAND": n,
+        "TVAL_TORQUE_CMD": n,
+        "TVAL_STATUS": n,
+        "MCU_STATUS": n,
+        "TVAL_ESTIMATE": n // 2,
+        "TVAL_SAFETY": n // 2,
+        "GNSS_SPEED": n // 10,
+        "RAIN_LIGHT": n // 10,
+        "TVAL_DIAG": n // 10,
+    }
+    est = [
+        CANTOOLS.decode_message(m.arbitration_id, m.data)
+        for m in frames
+        if m.arbitration_id == 0x102
+    ]
+    assert all(e["ESTIMATE_VALID"] == 0 and e["PEAK_MU"] == "SNA" for e in est)
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".blf"])
+def test_other_log_formats_are_complete_and_readable(tmp_path, suffix):
+    scenario = load_scenario("short-dry")
+    log = tmp_path / f"bus{suffix}"
+    result = run_on_bus(dataclasses.replace(scenario, duration_s=2.0), BusOptions(log_path=log))
+    frames = read_log(log)
+    assert len(frames) == result.summary["bus"]["frames_logged"] > 0
+    assert {m.arbitration_id for m in frames} == {s.frame_id for s in DB.specs}
+
+
+def test_unknown_log_suffix_and_missing_mf4_writer_are_clear_errors(tmp_path):
+    with pytest.raises(LogFormatError, match="unknown suffix"):
+        FrameLog(tmp_path / "bus.txt2")
+    if importlib.util.find_spec("asammdf") is None:
+        with pytest.raises(LogFormatError, match="asammdf"):
+            FrameLog(tmp_path / "bus.mf4")
+
+
+def test_realtime_mode_starts_and_stops_cleanly(tmp_path):
+    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=1.5)
+    log = tmp_path / "rt.log"
+    t0 = time.monotonic()
+    result = run_on_bus(scenario, BusOptions(realtime=True, channel="tval-rt-test", log_path=log))
+    wall = time.monotonic() - t0
+    bus = result.summary["bus"]
+    assert bus["timing"] == "realtime"
+    assert wall >= 1.5
+    assert not any(t.name == "tval-ecu" for t in threading.enumerate())
+    # The ECU ran on its own wall clock for about the bench's duration.
+    assert 100 <= bus["ecu_cycles"] <= 200
+    assert bus["mcu_commands_accepted"] >= 100
+    assert bus["frames_lost"] == 0
+    assert len(read_log(log)) == bus["frames_logged"]
+    assert result.summary["speed_error_max_kmh"] < 2.0
+
+
+def test_bus_options_refuse_combinations_that_cannot_work():
+    with pytest.raises(BenchSetupError, match="needs --realtime"):
+        BusOptions(ecu="external")
+    with pytest.raises(BenchSetupError, match="virtual interface"):
+        BusOptions(interface="socketcan", channel="vcan0")
+    with pytest.raises(BenchSetupError, match="lock-step with the internal ECU"):
+        BusOptions(realtime=True, drops=(DropWindow(0x100, 0, 1),))
+
+
+def test_bench_cli_default_is_the_internal_ecu_with_a_bus_log(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["run", "--scenario", "short-dry", "--out", str(out), "--duration", "1", "--no-plots"]
+    assert bench_main([*args, "--seed", "3"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ecu"] == "internal" and summary["seed"] == 3
+    assert summary["sim_s"] == pytest.approx(1.0)
+    assert summary["bus"]["log"] == str(out / "bus.log")
+    assert len(read_log(out / "bus.log")) == summary["bus"]["frames_logged"]
+    assert "frames logged" in capsys.readouterr().out
+    assert bench_main([*args, "--ecu", "external"]) == 2
+    assert bench_main([*args, "--interface", "socketcan"]) == 2
+    assert bench_main([*args, "--ecu", "none", "--log", str(tmp_path / "x.log")]) == 2
+    assert bench_main([*args, "--log", str(tmp_path / "x.csv2")]) == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_sigterm_leaves_a_complete_readable_log(tmp_path):
+    log = tmp_path / "bus.blf"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "sim_bench.cli", "run", "--scenario", "eudc-mixed"]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(tmp_path / "out"), "--log", str(log), "--quiet", "--no-plots"],
+        cwd=REPO,
+        env=env,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 60
+    while not (log.exists() and log.stat().st_size > 0) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    frames = read_log(log)
+    assert len(frames) > 1000
+    assert frames[-1].timestamp > frames[0].timestamp
+
+
+def test_ecu_cli_runs_on_a_bus_and_refuses_bad_input(tmp_path, capsys):
+    assert (
+        ecu_main(["--interface", "virtual", "--channel", "ecu-cli-test", "--duration", "0.2"]) == 0
+    )
+    report = json.loads(capsys.readouterr().out)
+    assert report["cycles"] == 20 and report["frames_sent"] > 0
+    assert ecu_main(["--interface", "no-such-interface", "--duration", "0.1"]) == 3
+    bad = tmp_path / "ecu.toml"
+    bad.write_text("[fallback]\nhold_ms = 50\nramp = 3\n")
+    assert ecu_main(["--config", str(bad), "--duration", "0.1"]) == 2
+    assert "ramp" in capsys.readouterr().err
+    assert ecu_main(["params"]) == 0
+
+
+def test_python_dash_m_tval_ecu_explains_its_options():
+    out = subprocess.run(
+        [sys.executable, "-m", "tval_ecu", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    for option in ("--interface", "--channel", "--config", "--duration", "params"):
+        assert option in out

@@ -1,0 +1,155 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.messages import (
+    DriverDemand,
+    EcuInputs,
+    GnssSpeed,
+    Mode,
+    RainLight,
+    Received,
+    RuntimeHealth,
+    RxStatus,
+    TvalEstimate,
+    TvalSafety,
+    WheelSpeeds,
+)
+from tval_ecu.core.step import EcuParams, EcuState, ecu_step
+from tval_ecu.vehicle import load_vehicle
+
+VEHICLE = load_vehicle()
+PARAMS = EcuParams(vehicle=VEHICLE, fallback_hold_ns=50_000_000, fallback_ramp_nm_s=2000.0)
+P = PARAMS.period_ns
+RAMP = 20.0  # N m per 10 ms step at 2000 N m/s
+OK = RxStatus.OK
+
+
+def inputs(k, accel=1.0, wheels=OK, gnss=OK, driver=OK, accel_valid=True, speed_valid=True):
+    return EcuInputs(
+        t_ns=k * P,
+        wheel_speeds=Received(WheelSpeeds((20.0, 20.0, 20.0, 20.0)), wheels),
+        gnss=Received(GnssSpeed(6.6, speed_valid), gnss),
+        driver=Received(DriverDemand(accel, accel_valid, accel < 0, accel > 0, 10.0), driver),
+        rain_light=Received(RainLight("dry", 0.0), OK),
+        health=RuntimeHealth(0, 0, False, 0),
+    )
+
+
+def run(seq, state=None):
+    state = state or EcuState()
+    outs = []
+    for inp in seq:
+        out, state = ecu_step(inp, state, PARAMS)
+        outs.append(out)
+    return outs, state
+
+
+def drv(a):
+    return tuple(float(x) for x in driver_wheel_torques(a, VEHICLE))
+
+
+def synced_state(accel=1.0):
+    _, state = run([inputs(k, accel) for k in range(100)])
+    assert state.mode is Mode.DRIVER_ONLY
+    return state
+
+
+def test_start_up_ramps_to_the_driver_then_passes_it_through():
+    outs, state = run([inputs(k, 1.0) for k in range(100)])
+    target = drv(1.0)
+    assert outs[0].status.mode is Mode.INIT
+    assert outs[0].torque_cmd.torque_nm[0] == pytest.approx(RAMP)
+    steps = int(np.ceil(target[0] / RAMP))
+    assert outs[steps - 1].torque_cmd.torque_nm == target
+    assert outs[steps - 1].status.mode is Mode.DRIVER_ONLY
+    for a in (-3.0, 0.2, 2.5):
+        out, state = ecu_step(inputs(100, a), state, PARAMS)
+        assert out.torque_cmd.torque_nm == drv(a)  # driver-only: a pass-through
+        assert out.status.mode is Mode.DRIVER_ONLY
+
+
+def test_sensor_fault_holds_then_ramps_to_the_driver_exactly_in_time():
+    state = synced_state(1.0)
+    held = state.torque_nm
+    seq = [inputs(100 + i, 0.0, wheels=RxStatus.TIMEOUT) for i in range(30)]
+    outs, state = run(seq, state)
+    hold_steps = PARAMS.fallback_hold_ns // P
+    for i in range(hold_steps):
+        assert outs[i].torque_cmd.torque_nm == held, i
+        assert outs[i].status.mode is Mode.FALLBACK_HOLD
+        assert outs[i].status.fault_wheel_speeds and not outs[i].status.fault_gnss
+    first_ramp = outs[hold_steps].torque_cmd.torque_nm
+    assert first_ramp[0] == pytest.approx(held[0] - RAMP)
+    assert outs[hold_steps].status.mode is Mode.FALLBACK_RAMP
+    n_ramp = int(np.ceil(held[0] / RAMP))
+    done = outs[hold_steps + n_ramp - 1]
+    assert done.torque_cmd.torque_nm == drv(0.0)
+    assert done.status.mode is Mode.DRIVER_ONLY and done.status.fault_wheel_speeds
+    # Still degraded afterwards, but following the driver.
+    assert outs[-1].torque_cmd.torque_nm == drv(0.0)
+
+
+def test_gnss_validity_bit_counts_as_a_gnss_fault():
+    state = synced_state()
+    out, _ = ecu_step(inputs(100, speed_valid=False), state, PARAMS)
+    assert out.status.fault_gnss and out.status.mode is Mode.FALLBACK_HOLD
+
+
+@pytest.mark.parametrize("how", ["timeout", "validity_bit"])
+def test_invalid_driver_request_cuts_drive_at_once(how):
+    state = synced_state(1.0)
+    bad = (
+        inputs(100, driver=RxStatus.TIMEOUT) if how == "timeout" else inputs(100, accel_valid=False)
+    )
+    out, state = ecu_step(bad, state, PARAMS)
+    assert out.torque_cmd.torque_nm == (0.0, 0.0, 0.0, 0.0)
+    assert out.status.mode is Mode.NO_DRIVER_DEMAND and out.status.fault_driver_demand
+
+
+def test_invalid_driver_request_while_braking_holds_then_releases_the_brake():
+    state = synced_state(-4.0)
+    braking = state.torque_nm
+    assert all(t < 0 for t in braking)
+    outs, state = run([inputs(100 + i, driver=RxStatus.FRAME_ERRORS) for i in range(200)], state)
+    for i in range(5):
+        assert outs[i].torque_cmd.torque_nm == braking
+    assert outs[5].torque_cmd.torque_nm[0] == pytest.approx(braking[0] + RAMP)
+    assert outs[-1].torque_cmd.torque_nm == (0.0, 0.0, 0.0, 0.0)
+    # The driver comes back: the torque rejoins on the ramp, never with a step.
+    outs, state = run([inputs(300 + i, 1.0) for i in range(40)], state)
+    assert outs[0].torque_cmd.torque_nm[0] == pytest.approx(RAMP)
+    assert outs[0].status.mode is Mode.FALLBACK_RAMP
+    assert outs[-1].torque_cmd.torque_nm == drv(1.0)
+    assert outs[-1].status.mode is Mode.DRIVER_ONLY
+
+
+def test_outputs_stay_inside_the_vehicle_limits_and_estimates_are_not_invented():
+    _, state = run([inputs(k, 4.0) for k in range(300)])
+    out, _ = ecu_step(inputs(300, 4.0), state, PARAMS)
+    assert max(out.torque_cmd.torque_nm) <= VEHICLE.max_drive_torque_nm
+    out, _ = ecu_step(inputs(301, -12.0), state, PARAMS)
+    assert min(out.torque_cmd.torque_nm) >= -VEHICLE.max_brake_torque_nm
+    assert out.estimate == TvalEstimate.not_available()
+    assert out.safety == TvalSafety.not_available()
+    assert out.status.fault_estimator and not out.status.req_active
+    assert out.status.blend_weight == 0.0 and out.diag.ess is None
+
+
+def test_step_is_pure_same_inputs_same_outputs():
+    seq = [
+        inputs(k, 0.5 * np.sin(k / 7), wheels=OK if k % 50 < 40 else RxStatus.TIMEOUT)
+        for k in range(300)
+    ]
+    a, sa = run(seq)
+    b, sb = run(seq)
+    assert a == b and sa == sb
+
+
+def test_bad_parameters_raise():
+    with pytest.raises(ValueError, match="fallback_ramp_nm_s"):
+        dataclasses.replace(PARAMS, fallback_ramp_nm_s=0.0)
+    with pytest.raises(ValueError, match="period_ns"):
+        dataclasses.replace(PARAMS, period_ns=0)
