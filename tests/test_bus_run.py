@@ -26,7 +26,9 @@ from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
 from tval_ecu.cli import main as ecu_main
+from tval_ecu.config import default_config
 from tval_ecu.core.messages import Mode
+from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
 
 DB = load_database()
 # Typed as Any: cantools returns a union of database kinds and of decode results.
@@ -188,6 +190,36 @@ def test_realtime_mode_starts_and_stops_cleanly(tmp_path):
     assert bus["frames_lost"] == 0
     assert len(read_log(log)) == bus["frames_logged"]
     assert result.summary["speed_error_max_kmh"] < 2.0
+
+
+def test_external_ecu_mode_talks_to_a_separately_started_ecu(tmp_path):
+    # The ECU as `tval-ecu` runs it (its own bus, wall clock), here in a thread because
+    # python-can's virtual bus does not cross processes; the vcan tier has its own tests.
+    channel = "tval-external-test"
+    stop = threading.Event()
+    results: list[EcuRunResult] = []
+    ecu = threading.Thread(
+        target=lambda: results.append(
+            run_ecu_realtime(DB, default_config(), "virtual", channel, stop)
+        )
+    )
+    ecu.start()
+    try:
+        scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=1.5)
+        opts = BusOptions(
+            ecu="external", realtime=True, channel=channel, log_path=tmp_path / "x.log"
+        )
+        result = run_on_bus(scenario, opts)
+    finally:
+        stop.set()
+        ecu.join(timeout=5)
+    bus = result.summary["bus"]
+    assert result.summary["ecu"] == "external"
+    assert "ecu_cycles" not in bus  # the bench cannot see inside an external ECU
+    assert bus["mcu_commands_accepted"] >= 100
+    assert results and results[0].counters.frames_received > 0
+    ecu_ids = {DB[n].spec.frame_id for n in ("TVAL_TORQUE_CMD", "TVAL_STATUS", "TVAL_DIAG")}
+    assert ecu_ids <= {m.arbitration_id for m in read_log(tmp_path / "x.log")}
 
 
 def test_bus_options_refuse_combinations_that_cannot_work():

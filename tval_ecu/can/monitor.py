@@ -56,12 +56,8 @@ class MessageStats:
     accepted: int = 0
     lost: int = 0
     timeouts: int = 0
+    rejected_total: int = 0
     rejected: dict[FrameFault, int] = field(default_factory=lambda: dict.fromkeys(FrameFault, 0))
-
-    @property
-    def rejected_total(self) -> int:
-        """Frames rejected for any reason."""
-        return sum(self.rejected.values())
 
 
 class MessageMonitor:
@@ -111,6 +107,7 @@ class MessageMonitor:
 
     def _reject(self, fault: FrameFault) -> None:
         self.stats.rejected[fault] += 1
+        self.stats.rejected_total += 1
         self._good_in_row = 0
         self._bad_in_row += 1
         if self._bad_in_row >= self.params.errors_to_invalid:

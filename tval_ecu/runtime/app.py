@@ -115,6 +115,7 @@ class EcuApp:
             if name not in self.monitor.by_name:
                 raise EcuSetupError(f"{name} does not list {ECU_NODE} as a receiver in {db.path}")
             self._rx[name] = self.monitor.by_name[name]
+        self._typed: dict[str, tuple[int, object]] = {}
         self.state = EcuState()
         self.counters = EcuCounters()
         self.overrun_count = 0
@@ -129,7 +130,11 @@ class EcuApp:
 
     def _received(self, name: str) -> Received[Any]:
         mon = self._rx[name]
-        msg = None if mon.signals is None else frames.ECU_RX_DECODERS[name](mon.signals)
+        accepted, msg = self._typed.get(name, (0, None))
+        if mon.stats.accepted != accepted and mon.signals is not None:
+            # A new frame was accepted since the last cycle: convert it once.
+            msg = frames.ECU_RX_DECODERS[name](mon.signals)
+            self._typed[name] = (mon.stats.accepted, msg)
         return Received(msg, mon.status)
 
     def cycle(self, t_ns: int) -> EcuOutputs:
