@@ -316,6 +316,7 @@ class BusLink:
                     "frames_sent_ecu": counters.frames_sent - dropped,
                     "ecu_send_errors": counters.send_errors,
                     "ecu_encode_errors": counters.encode_errors,
+                    "ecu_step_errors": counters.step_errors,
                     "ecu_codec_us_per_cycle": counters.codec_wall_ns / cycles / 1e3,
                     "ecu_bus_io_us_per_cycle": counters.bus_io_wall_ns / cycles / 1e3,
                     "ecu_step_us_per_cycle": counters.step_wall_ns / cycles / 1e3,

@@ -24,7 +24,7 @@ from sim_bench.nodes import BenchSetupError
 from sim_bench.report import write_run
 from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
-from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, BusOpenError
+from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
 from tval_ecu.config import EcuConfigError, load_config
 from tval_ecu.runtime.app import EcuSetupError
@@ -60,16 +60,7 @@ def _parser() -> argparse.ArgumentParser:
         "in another process (tval-ecu) on --interface/--channel, needs --realtime; none: "
         "no bus, the driver's torques go straight to the plant",
     )
-    run.add_argument(
-        "--interface",
-        default=DEFAULT_INTERFACE,
-        help=f"python-can interface (default: {DEFAULT_INTERFACE}; others need --realtime)",
-    )
-    run.add_argument(
-        "--channel",
-        default=DEFAULT_CHANNEL,
-        help=f"python-can channel (default: {DEFAULT_CHANNEL})",
-    )
+    add_bus_arguments(run, note="; others need --realtime")
     run.add_argument(
         "--realtime",
         action="store_true",

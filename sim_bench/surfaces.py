@@ -17,10 +17,11 @@ from importlib import resources
 from types import MappingProxyType
 from typing import Final
 
+from tval_ecu.core.messages import SURFACE_STATES
 from tval_ecu.core.tyre import MagicFormula
 
 #: States of the rain/light sensor, in the order of its DBC value table.
-RAIN_SENSOR_STATES: Final = ("dry", "rain", "snow")
+RAIN_SENSOR_STATES: Final = SURFACE_STATES
 
 
 @dataclass(frozen=True, slots=True)

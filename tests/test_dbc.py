@@ -16,7 +16,7 @@ from tval_ecu.can.dbc import (
     load_database,
 )
 from tval_ecu.can.e2e import apply_e2e
-from tval_ecu.core.messages import Mode, TvalEstimate, TvalSafety
+from tval_ecu.core.messages import SURFACE_STATES, Mode, TvalEstimate, TvalSafety
 
 DB = load_database()
 # Typed as Any: cantools returns a union of database kinds and of decode results.
@@ -99,7 +99,7 @@ def test_value_tables_match_the_typed_enums():
     mode = CANTOOLS.get_message_by_name("TVAL_STATUS").get_signal_by_name("MODE")
     assert {int(k): str(v) for k, v in mode.choices.items()} == {m.value: m.name for m in Mode}
     surface = CANTOOLS.get_message_by_name("RAIN_LIGHT").get_signal_by_name("SURFACE_STATE")
-    assert [str(surface.choices[i]) for i in range(3)] == list(frames.SURFACE_STATES)
+    assert [str(surface.choices[i]) for i in range(3)] == list(SURFACE_STATES)
 
 
 def _random_values(codec, rng):

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
 
-from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, BusOpenError
+from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
 from tval_ecu.config import EcuConfigError, load_config
 from tval_ecu.core.prior import PRIOR_BOX
@@ -34,16 +34,7 @@ def _parser() -> argparse.ArgumentParser:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "--interface",
-        default=DEFAULT_INTERFACE,
-        help=f"python-can interface, e.g. socketcan or virtual (default: {DEFAULT_INTERFACE})",
-    )
-    parser.add_argument(
-        "--channel",
-        default=DEFAULT_CHANNEL,
-        help=f"python-can channel, e.g. vcan0 (default: {DEFAULT_CHANNEL})",
-    )
+    add_bus_arguments(parser)
     parser.add_argument(
         "--config",
         type=Path,

@@ -26,7 +26,6 @@ Unknown tables or keys and values of the wrong type are refused with the key's n
 from __future__ import annotations
 
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import Any
 
 from tval_ecu.can.monitor import MonitorParams
 from tval_ecu.core.step import EcuParams
+from tval_ecu.tomlfile import read_toml
 from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 
 NS_PER_MS = 1_000_000
@@ -150,11 +150,5 @@ def load_config(path: str | Path | None) -> EcuConfig:
     if path is None:
         return default_config()
     file = Path(path)
-    try:
-        with file.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise EcuConfigError(f"ECU configuration {file} not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise EcuConfigError(f"{file}: not valid TOML: {exc}") from exc
+    data = read_toml(file, EcuConfigError, "ECU configuration")
     return parse_config(data, file.parent, str(file))

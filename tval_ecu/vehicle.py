@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
+
+from tval_ecu.tomlfile import read_toml
 
 #: Gravitational acceleration (m/s^2).
 GRAVITY_M_S2 = 9.81
@@ -194,11 +195,5 @@ def default_vehicle_path() -> Path:
 def load_vehicle(path: str | Path | None = None) -> VehicleParams:
     """Load and check a vehicle data file (the built-in sedan when ``path`` is None)."""
     file = Path(path) if path is not None else default_vehicle_path()
-    try:
-        with file.open("rb") as fh:
-            data = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise VehicleConfigError(f"vehicle file {str(file)!r} not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise VehicleConfigError(f"vehicle file {str(file)!r} is not valid TOML: {exc}") from exc
+    data = read_toml(file, VehicleConfigError, "vehicle file")
     return parse_vehicle(data, where=str(file))

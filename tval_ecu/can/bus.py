@@ -7,6 +7,7 @@ up to a per-cycle limit so a flooded bus cannot stretch a cycle without bound.
 
 from __future__ import annotations
 
+import argparse
 from typing import Any
 
 import can
@@ -14,6 +15,21 @@ import can
 #: Interface and channel of the embedded default bus: python-can's in-process virtual bus.
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "tval"
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser, note: str = "") -> None:
+    """Add the ``--interface`` and ``--channel`` options every tval command shares."""
+    parser.add_argument(
+        "--interface",
+        default=DEFAULT_INTERFACE,
+        help=f"python-can interface, e.g. socketcan or virtual (default: {DEFAULT_INTERFACE}"
+        f"{note})",
+    )
+    parser.add_argument(
+        "--channel",
+        default=DEFAULT_CHANNEL,
+        help=f"python-can channel, e.g. vcan0 (default: {DEFAULT_CHANNEL})",
+    )
 
 
 class BusOpenError(RuntimeError):

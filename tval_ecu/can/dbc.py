@@ -29,6 +29,7 @@ import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cantools
 import cantools.database
@@ -121,27 +122,45 @@ class MessageSpec:
         return tuple(s for s in self.signals if s.name not in ("CRC", "COUNTER"))
 
 
+class _Field(NamedTuple):
+    """One signal, compiled: bit position and mask, conversion, limits, special raws."""
+
+    name: str
+    start: int
+    mask: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    lo: float
+    hi: float
+    sna: int | None
+    by_name: dict[str, int]
+    special: dict[int, str]
+    tol: float
+
+
 class MessageCodec:
     """Compiled encoder and decoder of one message (see the module docstring)."""
 
     def __init__(self, spec: MessageSpec) -> None:
         self.spec = spec
         self._fields = tuple(
-            (
-                s.name,
-                s.start_bit,
-                (1 << s.length) - 1,
-                s.length,
-                s.is_signed,
-                s.scale,
-                s.offset,
-                s.minimum,
-                s.maximum,
-                s.sna_raw,
-                {v: k for k, v in s.choices.items()},
-                s.special_raws,
+            _Field(
+                name=s.name,
+                start=s.start_bit,
+                mask=(1 << s.length) - 1,
+                length=s.length,
+                signed=s.is_signed,
+                scale=s.scale,
+                offset=s.offset,
+                lo=s.minimum,
+                hi=s.maximum,
+                sna=s.sna_raw,
+                by_name={v: k for k, v in s.choices.items()},
+                special=s.special_raws,
                 # Tolerance for float round-off at the range limits: a thousandth of a step.
-                1e-3 * abs(s.scale),
+                tol=1e-3 * abs(s.scale),
             )
             for s in spec.data_signals
         )
@@ -168,48 +187,35 @@ class MessageCodec:
         if unknown:
             raise EncodeError(f"{spec.name}: unknown signal(s) {sorted(unknown)}")
         bits = 0
-        for (
-            name,
-            start,
-            mask,
-            length,
-            signed,
-            scale,
-            offset,
-            lo,
-            hi,
-            sna,
-            names,
-            _,
-            tol,
-        ) in self._fields:
+        for f in self._fields:
+            name = f.name
             try:
                 value = values[name]
             except KeyError:
                 raise EncodeError(f"signal {name} of message {spec.name} has no value") from None
             if value is None:
-                if sna is None:
+                if f.sna is None:
                     raise EncodeError(
                         f"signal {name} of message {spec.name} has no SNA value, got None"
                     )
-                raw = sna
+                raw = f.sna
             elif isinstance(value, str):
-                if value not in names:
+                if value not in f.by_name:
                     raise EncodeError(
                         f"signal {name} of message {spec.name}: {value!r} is not one of "
-                        f"{sorted(names)}"
+                        f"{sorted(f.by_name)}"
                     )
-                raw = names[value]
+                raw = f.by_name[value]
             else:
                 x = float(value)
-                if not (lo - tol <= x <= hi + tol):
+                if not (f.lo - f.tol <= x <= f.hi + f.tol):
                     raise EncodeError(
-                        f"signal {name} of message {spec.name}: {x!r} is outside [{lo}, {hi}]"
+                        f"signal {name} of message {spec.name}: {x!r} is outside [{f.lo}, {f.hi}]"
                     )
-                raw = round((x - offset) / scale)
-                if signed and raw < 0:
-                    raw += 1 << length
-            bits |= (raw & mask) << start
+                raw = round((x - f.offset) / f.scale)
+                if f.signed and raw < 0:
+                    raw += 1 << f.length
+            bits |= (raw & f.mask) << f.start
         payload = bytearray(bits.to_bytes(spec.dlc, "little"))
         if spec.data_id is not None:
             apply_e2e(payload, counter, spec.data_id)
@@ -242,36 +248,23 @@ class MessageCodec:
             counter = read_counter(data)
         bits = int.from_bytes(data, "little")
         out: dict[str, DecodedValue] = {}
-        for (
-            name,
-            start,
-            mask,
-            length,
-            signed,
-            scale,
-            offset,
-            lo,
-            hi,
-            sna,
-            _,
-            special,
-            tol,
-        ) in self._fields:
-            raw = (bits >> start) & mask
-            if raw == sna:
-                out[name] = None
+        for f in self._fields:
+            raw = (bits >> f.start) & f.mask
+            if raw == f.sna:
+                out[f.name] = None
                 continue
-            if raw in special:
-                out[name] = special[raw]
+            if raw in f.special:
+                out[f.name] = f.special[raw]
                 continue
-            if signed and raw >> (length - 1):
-                raw -= 1 << length
-            x = offset + scale * raw
-            if not (lo - tol <= x <= hi + tol):
+            if f.signed and raw >> (f.length - 1):
+                raw -= 1 << f.length
+            x = f.offset + f.scale * raw
+            if not (f.lo - f.tol <= x <= f.hi + f.tol):
                 raise FrameError(
-                    FrameFault.RANGE, f"{spec.name}: signal {name} = {x!r} outside [{lo}, {hi}]"
+                    FrameFault.RANGE,
+                    f"{spec.name}: signal {f.name} = {x!r} outside [{f.lo}, {f.hi}]",
                 )
-            out[name] = x
+            out[f.name] = x
         return out, counter
 
 

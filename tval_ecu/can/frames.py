@@ -12,6 +12,7 @@ from typing import Any
 
 from tval_ecu.can.dbc import DecodedValue, SignalValue
 from tval_ecu.core.messages import (
+    SURFACE_STATES,
     DriverDemand,
     GnssSpeed,
     McuStatus,
@@ -29,9 +30,6 @@ Signals = Mapping[str, DecodedValue]
 
 #: Wheel order on the bus and in every torque/speed tuple.
 WHEELS = ("FL", "FR", "RL", "RR")
-
-#: Raw-value names of ``RAIN_LIGHT.SURFACE_STATE`` (DBC value table ``SurfaceState``).
-SURFACE_STATES = ("dry", "rain", "snow")
 
 #: Name of ``TVAL_SAFETY.V_CRIT``'s entry for "no critical speed" (understeering car).
 V_CRIT_UNLIMITED = "UNLIMITED"

@@ -18,6 +18,10 @@ T = TypeVar("T")
 Torques = tuple[float, float, float, float]
 """Wheel torques (N m) in the order FL, FR, RL, RR."""
 
+#: States the rain/light sensor reports (``RAIN_LIGHT.SURFACE_STATE``, value table
+#: ``SurfaceState``), in raw-value order.
+SURFACE_STATES = ("dry", "rain", "snow")
+
 
 class Mode(enum.IntEnum):
     """Arbitration mode (value table ``TvalMode`` of ``TVAL_STATUS.MODE``)."""

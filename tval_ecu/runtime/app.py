@@ -61,6 +61,7 @@ class EcuCounters:
     frames_sent: int = 0
     send_errors: int = 0
     encode_errors: int = 0
+    step_errors: int = 0
     rx_backlog_cycles: int = 0
     codec_wall_ns: int = 0
     bus_io_wall_ns: int = 0
@@ -137,8 +138,14 @@ class EcuApp:
             self._typed[name] = (mon.stats.accepted, msg)
         return Received(msg, mon.status)
 
-    def cycle(self, t_ns: int) -> EcuOutputs:
-        """Run one cycle at time ``t_ns`` (module docstring); returns what was computed."""
+    def cycle(self, t_ns: int) -> EcuOutputs | None:
+        """Run one cycle at time ``t_ns`` (module docstring).
+
+        Returns
+        -------
+        EcuOutputs or None
+            What the step computed, or None if it raised (then nothing was sent).
+        """
         start_ns = self.clock.now_ns()
         w0 = time.perf_counter_ns()
         rx, backlog = drain(self.bus, self.config.max_rx_frames)
@@ -169,12 +176,19 @@ class EcuApp:
             ),
         )
         w1 = time.perf_counter_ns()
-        outputs, self.state = ecu_step(inputs, self.state, self.config.step)
+        try:
+            outputs, self.state = ecu_step(inputs, self.state, self.config.step)
+        except Exception:
+            # A fault inside the step must not stop the ECU, and nothing computed by a
+            # failed step may go out: this cycle sends no frame (the motor controller
+            # times out to the driver's torques) and the error is counted.
+            c.step_errors += 1
+            outputs = None
         w2 = time.perf_counter_ns()
         stamp = t_ns / 1e9
         k = c.cycles
         out_frames: list[can.Message] = []
-        for tx in self._tx:
+        for tx in self._tx if outputs is not None else ():
             if k % tx.every:
                 continue
             name = tx.codec.spec.name
