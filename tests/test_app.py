@@ -109,3 +109,33 @@ def test_a_flood_is_taken_in_bounded_slices(buses):
     app.cycle(3 * P)
     assert app.counters.frames_received == 200
     assert app.monitor.unknown_frames == 200
+
+
+class SteppingClock(SimulatedClock):
+    """Each reading of the clock moves it on by 1.234 ms: every cycle then 'takes' that."""
+
+    def now_ns(self) -> int:
+        self.advance_ns(1_234_000)
+        return super().now_ns()
+
+
+def test_overruns_and_step_time_reach_status_and_diag(buses):
+    ecu_bus, bench = buses
+    app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
+    counters: dict[str, int] = {}
+    for k in range(10):
+        send_inputs(bench, k, counters)
+        app.cycle(k * P)
+    received(bench)
+    app.note_overrun(3)
+    send_inputs(bench, 10, counters)
+    app.cycle(10 * P)
+    sent = {m.arbitration_id: m for m in received(bench)}
+    status = frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
+    diag = frames.diag_from(DB["TVAL_DIAG"].decode(sent[0x104].data)[0])
+    assert status.fault_overrun
+    assert diag.overrun_count == 3 and diag.step_time_us == 1234 and diag.ess is None
+    send_inputs(bench, 11, counters)
+    app.cycle(11 * P)
+    sent = {m.arbitration_id: m for m in received(bench)}
+    assert not frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0]).fault_overrun

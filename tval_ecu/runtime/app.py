@@ -122,7 +122,6 @@ class EcuApp:
         self.overrun_count = 0
         self._overrun_last = False
         self._step_time_us = 0
-        self.last_outputs: EcuOutputs | None = None
 
     def note_overrun(self, total: int) -> None:
         """Tell the app that the scheduler counted an overrun (``total`` so far)."""
@@ -185,11 +184,31 @@ class EcuApp:
             c.step_errors += 1
             outputs = None
         w2 = time.perf_counter_ns()
+        out_frames = [] if outputs is None else self._encode_due(outputs, t_ns)
+        w3 = time.perf_counter_ns()
+        for frame in out_frames:
+            try:
+                self.bus.send(frame)
+                c.frames_sent += 1
+            except can.CanError:
+                c.send_errors += 1
+        w4 = time.perf_counter_ns()
+        c.codec_wall_ns += (w1 - wd) + (w3 - w2)
+        c.bus_io_wall_ns += (wd - w0) + (w4 - w3)
+        c.step_wall_ns += w2 - w1
+        c.cycle_wall_ns_max = max(c.cycle_wall_ns_max, w4 - w0)
+        c.cycles += 1
+        self._overrun_last = False
+        self._step_time_us = (self.clock.now_ns() - start_ns) // 1000
+        return outputs
+
+    def _encode_due(self, outputs: EcuOutputs, t_ns: int) -> list[can.Message]:
+        """Frames of the messages due this cycle, counter and CRC applied by the codec."""
+        c = self.counters
         stamp = t_ns / 1e9
-        k = c.cycles
         out_frames: list[can.Message] = []
-        for tx in self._tx if outputs is not None else ():
-            if k % tx.every:
+        for tx in self._tx:
+            if c.cycles % tx.every:
                 continue
             name = tx.codec.spec.name
             try:
@@ -209,20 +228,4 @@ class EcuApp:
                     data=data,
                 )
             )
-        w3 = time.perf_counter_ns()
-        for frame in out_frames:
-            try:
-                self.bus.send(frame)
-                c.frames_sent += 1
-            except can.CanError:
-                c.send_errors += 1
-        w4 = time.perf_counter_ns()
-        c.codec_wall_ns += (w1 - wd) + (w3 - w2)
-        c.bus_io_wall_ns += (wd - w0) + (w4 - w3)
-        c.step_wall_ns += w2 - w1
-        c.cycle_wall_ns_max = max(c.cycle_wall_ns_max, w4 - w0)
-        c.cycles += 1
-        self._overrun_last = False
-        self._step_time_us = (self.clock.now_ns() - start_ns) // 1000
-        self.last_outputs = outputs
-        return outputs
+        return out_frames
