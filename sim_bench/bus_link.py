@@ -39,6 +39,7 @@ from sim_bench.sensors import period_ns_from_rate
 from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, drain, open_bus
 from tval_ecu.can.dbc import CanDatabase
 from tval_ecu.config import EcuConfig, default_config
+from tval_ecu.core.messages import TvalEstimate, TvalSafety
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
@@ -98,6 +99,8 @@ class TickOutputs:
     torque_nm: FloatArray
     mcu_fallback: bool
     ecu_mode: int
+    estimate: TvalEstimate
+    safety: TvalSafety
 
 
 @dataclass(slots=True)
@@ -273,7 +276,8 @@ class BusLink:
         torque = self.mcu.torques(t)
         if self.mcu.tx.due(t):
             self._send(self.mcu.status_frame(t))
-        return TickOutputs(torque, self.mcu.fallback, self.mcu.ecu_mode())
+        est, saf = self.mcu.estimate()
+        return TickOutputs(torque, self.mcu.fallback, self.mcu.ecu_mode(), est, saf)
 
     # -- figures ------------------------------------------------------------------------
 

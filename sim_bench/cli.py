@@ -26,7 +26,7 @@ from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.config import EcuConfigError, load_config
+from tval_ecu.config import EcuConfigError, default_config, load_config, with_particles
 from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.vehicle import VehicleConfigError
 
@@ -82,6 +82,12 @@ def _parser() -> argparse.ArgumentParser:
         "--ecu-config", type=Path, default=None, help="ECU configuration TOML (internal ECU)"
     )
     run.add_argument("--dbc", type=Path, default=None, help="DBC file (default: dbc/tval.dbc)")
+    run.add_argument(
+        "--particles",
+        type=int,
+        default=None,
+        help="particles of the internal ECU's estimator (default 10000); fewer is faster",
+    )
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     sub.add_parser("scenarios", help="list the built-in scenarios")
@@ -106,8 +112,11 @@ def _run(args: argparse.Namespace) -> RunResult:
             raise BenchSetupError("--ecu none has no bus: --log and --realtime need an ECU")
         return run_offline(scenario, progress=progress)
     config = None
-    if args.ecu_config is not None:
-        config = load_config(args.ecu_config)
+    if args.ecu_config is not None or args.particles is not None:
+        base = load_config(args.ecu_config) if args.ecu_config is not None else None
+        config = with_particles(
+            base if base is not None else default_config(scenario.vehicle), args.particles
+        )
     db = load_database(args.dbc)
     options = BusOptions(
         ecu=args.ecu,

@@ -30,6 +30,8 @@ from tval_ecu.core.messages import (
     McuStatus,
     RainLight,
     RxStatus,
+    TvalEstimate,
+    TvalSafety,
     WheelSpeeds,
 )
 from tval_ecu.vehicle import VehicleParams
@@ -160,6 +162,8 @@ class MotorController:
         self._cmd = self.monitor.by_name["TVAL_TORQUE_CMD"]
         self._driver = self.monitor.by_name["DRIVER_DEMAND"]
         self._status = self.monitor.by_name["TVAL_STATUS"]
+        self._estimate = self.monitor.by_name["TVAL_ESTIMATE"]
+        self._safety = self.monitor.by_name["TVAL_SAFETY"]
         self.tx = TxNode(db["MCU_STATUS"])
         self.fallback = True
         self.fallback_ticks = 0
@@ -193,6 +197,20 @@ class MotorController:
         if self._status.signals is None:
             return -1
         return int(frames.status_from(self._status.signals).mode)
+
+    def estimate(self) -> tuple[TvalEstimate, TvalSafety]:
+        """Last accepted ``TVAL_ESTIMATE`` and ``TVAL_SAFETY`` (not available before)."""
+        est = (
+            frames.estimate_from(self._estimate.signals)
+            if self._estimate.signals is not None
+            else TvalEstimate.not_available()
+        )
+        saf = (
+            frames.safety_from(self._safety.signals)
+            if self._safety.signals is not None
+            else TvalSafety.not_available()
+        )
+        return est, saf
 
     def status_frame(self, t_ns: int) -> Message:
         """``MCU_STATUS`` for the torques just chosen."""

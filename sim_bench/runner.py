@@ -37,6 +37,17 @@ from tval_ecu.core.allocation import driver_wheel_torques
 FloatArray = npt.NDArray[np.float64]
 
 
+#: The ECU's published estimates as the bench received them (NaN: not available).
+ESTIMATE_KEYS = (
+    "est_mu_front",
+    "est_mu_rear",
+    "est_peak_mu",
+    "est_peak_mu_std",
+    "est_fmax_rear_std_n",
+    "est_stop_dist_min_m",
+)
+
+
 @dataclass(frozen=True, slots=True)
 class RunResult:
     """Recorded arrays (one row per tick, at the tick's end) and the summary figures."""
@@ -166,6 +177,7 @@ def _simulate(
         rec_w["torque_driver_nm"] = np.empty((n, 4))
         mcu_fallback = np.empty(n, dtype=np.int8)
         ecu_mode = np.empty(n, dtype=np.int8)
+        rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS}
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
     with contextlib.ExitStack() as stack:
         if bus is not None:
@@ -195,6 +207,17 @@ def _simulate(
                 rec_w["torque_driver_nm"][k] = driver_torque
                 mcu_fallback[k] = tick.mcu_fallback
                 ecu_mode[k] = tick.ecu_mode
+                if tick.estimate.valid:
+                    e = tick.estimate
+                    for key, value in zip(
+                        ESTIMATE_KEYS[:5],
+                        (e.mu_front, e.mu_rear, e.peak_mu, e.peak_mu_std, e.fmax_rear_std_n),
+                        strict=True,
+                    ):
+                        if value is not None:
+                            rec_est[key][k] = value
+                if tick.safety.valid and tick.safety.stop_dist_min_m is not None:
+                    rec_est["est_stop_dist_min_m"][k] = tick.safety.stop_dist_min_m
             omega_start = state.omega_rad_s
             idx = schedule.index_at(t_ns)
             surface = schedule.changes[idx].surface
@@ -257,6 +280,7 @@ def _simulate(
     if link is not None:
         ts["mcu_fallback"] = mcu_fallback
         ts["ecu_mode"] = ecu_mode
+        ts.update(rec_est)
 
     err_kmh = (ts["speed_m_s"] - ts["speed_ref_m_s"]) * KMH_PER_M_S
     duration = float(t[-1])

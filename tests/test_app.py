@@ -5,7 +5,7 @@ import pytest
 
 from tval_ecu.can import frames
 from tval_ecu.can.dbc import load_database
-from tval_ecu.config import default_config
+from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.messages import DriverDemand, GnssSpeed, Mode, RainLight, WheelSpeeds
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import EcuApp
@@ -53,18 +53,18 @@ def received(bus):
 
 def test_messages_go_out_at_their_dbc_cycle_times(buses):
     ecu_bus, bench = buses
-    app = EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
+    app = EcuApp(DB, with_particles(default_config(), 500), ecu_bus, SimulatedClock())
     counters: dict[str, int] = {}
     ids_by_cycle = []
     for k in range(40):
         send_inputs(bench, k, counters)
         app.cycle(k * P)
         ids_by_cycle.append(sorted(m.arbitration_id for m in received(bench)))
-    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104]
+    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105]
     assert ids_by_cycle[1] == [0x100, 0x101]
     assert ids_by_cycle[2] == [0x100, 0x101, 0x102, 0x103]
     assert ids_by_cycle[10] == ids_by_cycle[0]
-    assert app.counters.frames_sent == 40 * 2 + 20 * 2 + 4
+    assert app.counters.frames_sent == 40 * 2 + 20 * 2 + 4 * 2
     # GNSS and rain/light every 100 ms: valid after 3 frames (k = 20), then DRIVER_ONLY.
     assert app.state.mode is Mode.DRIVER_ONLY
     assert app.monitor.fault_count == 0

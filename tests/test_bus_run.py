@@ -26,7 +26,7 @@ from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
 from tval_ecu.cli import main as ecu_main
-from tval_ecu.config import default_config
+from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.messages import Mode
 from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
 
@@ -42,10 +42,21 @@ def read_log(path):
         return list(reader)
 
 
+#: Particles of the ECU in the bus tests: the closed-loop checks do not depend on N, and
+#: 2,000 keep the 400 s runs short (the estimator tests use the default 10,000).
+TEST_PARTICLES = 2000
+
+
+def options(**kwargs):
+    scenario_vehicle = load_scenario("eudc-mixed").vehicle
+    config = with_particles(default_config(scenario_vehicle), TEST_PARTICLES)
+    return BusOptions(ecu_config=config, **kwargs)
+
+
 @pytest.fixture(scope="module")
 def eudc_bus(tmp_path_factory):
     log = tmp_path_factory.mktemp("eudc") / "bus.log"
-    return run_on_bus(load_scenario("eudc-mixed"), BusOptions(log_path=log)), log
+    return run_on_bus(load_scenario("eudc-mixed"), options(log_path=log)), log
 
 
 @pytest.mark.slow
@@ -76,7 +87,7 @@ def test_dropped_torque_commands_make_the_motor_controller_fall_back(tmp_path):
     cmd_id = DB["TVAL_TORQUE_CMD"].spec.frame_id
     drop = DropWindow(cmd_id, 10_000_000_000, 10_500_000_000)
     log = tmp_path / "bus.log"
-    result = run_on_bus(scenario, BusOptions(log_path=log, drops=(drop,)))
+    result = run_on_bus(scenario, options(log_path=log, drops=(drop,)))
     ts, bus = result.timeseries, result.summary["bus"]
     assert bus["frames_dropped_injected"] == 50
     fallback = np.flatnonzero(ts["mcu_fallback"])
@@ -109,7 +120,7 @@ def short_logs(tmp_path_factory):
     paths = []
     for name, seed in (("a", scenario.seed), ("b", scenario.seed), ("c", scenario.seed + 1)):
         path = folder / f"{name}.log"
-        run_on_bus(dataclasses.replace(scenario, seed=seed), BusOptions(log_path=path))
+        run_on_bus(dataclasses.replace(scenario, seed=seed), options(log_path=path))
         paths.append(path)
     return paths
 
@@ -147,13 +158,19 @@ def test_the_log_decodes_with_cantools_every_frame_with_good_counters(short_logs
         "GNSS_SPEED": n // 10,
         "RAIN_LIGHT": n // 10,
         "TVAL_DIAG": n // 10,
+        "TVAL_DIAG_EST": n // 10,
     }
     est = [
         CANTOOLS.decode_message(m.arbitration_id, m.data)
         for m in frames
         if m.arbitration_id == 0x102
     ]
-    assert all(e["ESTIMATE_VALID"] == 0 and e["PEAK_MU"] == "SNA" for e in est)
+    # "Not available" (SNA) until the filter has its first GNSS and wheel speeds, then
+    # always valid, never an invented number in between.
+    first_valid = next(i for i, e in enumerate(est) if e["ESTIMATE_VALID"] == 1)
+    assert 0 < first_valid < 20
+    assert all(e["PEAK_MU"] == "SNA" for e in est[:first_valid])
+    assert all(isinstance(e["PEAK_MU"], float) for e in est[first_valid:])
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".blf"])
@@ -178,7 +195,7 @@ def test_realtime_mode_starts_and_stops_cleanly(tmp_path):
     scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=1.5)
     log = tmp_path / "rt.log"
     t0 = time.monotonic()
-    result = run_on_bus(scenario, BusOptions(realtime=True, channel="tval-rt-test", log_path=log))
+    result = run_on_bus(scenario, options(realtime=True, channel="tval-rt-test", log_path=log))
     wall = time.monotonic() - t0
     bus = result.summary["bus"]
     assert bus["timing"] == "realtime"
@@ -200,7 +217,9 @@ def test_external_ecu_mode_talks_to_a_separately_started_ecu(tmp_path):
     results: list[EcuRunResult] = []
     ecu = threading.Thread(
         target=lambda: results.append(
-            run_ecu_realtime(DB, default_config(), "virtual", channel, stop)
+            run_ecu_realtime(
+                DB, with_particles(default_config(), TEST_PARTICLES), "virtual", channel, stop
+            )
         )
     )
     ecu.start()
@@ -234,6 +253,7 @@ def test_bus_options_refuse_combinations_that_cannot_work():
 def test_bench_cli_default_is_the_internal_ecu_with_a_bus_log(tmp_path, capsys):
     out = tmp_path / "run"
     args = ["run", "--scenario", "short-dry", "--out", str(out), "--duration", "1", "--no-plots"]
+    args += ["--particles", "1000"]
     assert bench_main([*args, "--seed", "3"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["ecu"] == "internal" and summary["seed"] == 3
@@ -252,6 +272,7 @@ def test_sigterm_leaves_a_complete_readable_log(tmp_path):
     log = tmp_path / "bus.blf"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "sim_bench.cli", "run", "--scenario", "eudc-mixed"]
+    cmd += ["--particles", "1000"]
     proc = subprocess.Popen(
         [*cmd, "--out", str(tmp_path / "out"), "--log", str(log), "--quiet", "--no-plots"],
         cwd=REPO,
@@ -273,9 +294,8 @@ def test_sigterm_leaves_a_complete_readable_log(tmp_path):
 
 
 def test_ecu_cli_runs_on_a_bus_and_refuses_bad_input(tmp_path, capsys):
-    assert (
-        ecu_main(["--interface", "virtual", "--channel", "ecu-cli-test", "--duration", "0.2"]) == 0
-    )
+    args = ["--interface", "virtual", "--channel", "ecu-cli-test", "--particles", "1000"]
+    assert ecu_main([*args, "--duration", "0.2"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["cycles"] == 20 and report["frames_sent"] > 0
     assert ecu_main(["--interface", "no-such-interface", "--duration", "0.1"]) == 3
@@ -284,6 +304,7 @@ def test_ecu_cli_runs_on_a_bus_and_refuses_bad_input(tmp_path, capsys):
     assert ecu_main(["--config", str(bad), "--duration", "0.1"]) == 2
     assert "ramp" in capsys.readouterr().err
     assert ecu_main(["params"]) == 0
+    assert ecu_main(["--particles", "3", "--duration", "0.1"]) == 2
 
 
 def test_python_dash_m_tval_ecu_explains_its_options():

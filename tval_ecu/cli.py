@@ -19,7 +19,7 @@ from types import FrameType
 
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.config import EcuConfigError, load_config
+from tval_ecu.config import EcuConfigError, load_config, with_particles
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.runtime.realtime import run_ecu_realtime
@@ -48,6 +48,12 @@ def _parser() -> argparse.ArgumentParser:
         help="DBC file (default: the config's, then $TVAL_DBC, then dbc/tval.dbc)",
     )
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    parser.add_argument(
+        "--particles",
+        type=int,
+        default=None,
+        help="particles of the estimator (default: the config's, 10000); fewer is faster",
+    )
     sub = parser.add_subparsers(dest="command", required=False)
     params = sub.add_parser(
         "params", help="load and check a vehicle data file; print it with derived figures as JSON"
@@ -88,7 +94,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("tval-ecu: error: --duration must be > 0", file=sys.stderr)
         return 2
     try:
-        config = load_config(args.config)
+        config = with_particles(load_config(args.config), args.particles)
         db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
     except (EcuConfigError, DbcError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)

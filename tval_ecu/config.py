@@ -20,11 +20,21 @@ Tables and keys (defaults in brackets)::
     errors_to_invalid = 2               # rejected frames in a row that invalidate
     frames_to_recover = 3               # accepted frames in a row that re-validate
 
+    [estimator]
+    particles = 10000                   # N (tval-ecu/tval-bench --particles overrides)
+    seed = 0                            # seed of the filter's numpy Generator
+    resample_threshold = 0.5            # K_o: resample when N_eff < K_o N
+    process_sd_v_m_s = 0.01             # process noise per step on v
+    process_sd_omega_rad_s = 0.05       # process noise per step on each wheel spin
+    gate_sigma = 6.0                    # measurement gate, predictive standard deviations
+    reinit_after_steps = 50             # cycles with every measurement gated -> re-init
+
 Unknown tables or keys and values of the wrong type are refused with the key's name.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -32,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from tval_ecu.can.monitor import MonitorParams
+from tval_ecu.core.estimator.filter import EstimatorParams
 from tval_ecu.core.step import EcuParams
 from tval_ecu.tomlfile import read_toml
 from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
@@ -69,6 +80,15 @@ _KEYS: dict[str, tuple[str, ...]] = {
     "cycle": ("period_ms", "max_rx_frames", "gc_slack_ms"),
     "fallback": ("hold_ms", "ramp_nm_s"),
     "monitor": ("timeout_periods", "max_counter_delta", "errors_to_invalid", "frames_to_recover"),
+    "estimator": (
+        "particles",
+        "seed",
+        "resample_threshold",
+        "process_sd_v_m_s",
+        "process_sd_omega_rad_s",
+        "gate_sigma",
+        "reinit_after_steps",
+    ),
 }
 
 
@@ -115,7 +135,7 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
     except VehicleConfigError as exc:
         raise EcuConfigError(f"{where}: vehicle: {exc}") from exc
 
-    cyc, fb, mon = tables["cycle"], tables["fallback"], tables["monitor"]
+    cyc, fb, mon, est = tables["cycle"], tables["fallback"], tables["monitor"], tables["estimator"]
     period_ms = _int(cyc.get("period_ms", 10), f"{where}: [cycle].period_ms", 1)
     hold_ms = _int(fb.get("hold_ms", 50), f"{where}: [fallback].hold_ms", 0)
     monitor_values = {
@@ -123,8 +143,22 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
         for key in _KEYS["monitor"]
         if key in mon
     }
+    est_values: dict[str, Any] = {}
+    for key in ("particles", "seed", "reinit_after_steps"):
+        if key in est:
+            est_values[key] = _int(est[key], f"{where}: [estimator].{key}", 0)
+    for key in ("resample_threshold", "process_sd_v_m_s", "process_sd_omega_rad_s", "gate_sigma"):
+        if key in est:
+            value = est[key]
+            if isinstance(value, bool) or not isinstance(value, int | float):
+                raise EcuConfigError(f"{where}: [estimator].{key} = {value!r} must be a number")
+            est_values[key] = float(value)
+    seed = est_values.pop("seed", 0)
+    if "particles" in est_values:
+        est_values["n_particles"] = est_values.pop("particles")
     try:
         monitor = MonitorParams(**monitor_values)
+        estimator = EstimatorParams(**est_values)
         step = EcuParams(
             vehicle=vehicle,
             period_ns=period_ms * NS_PER_MS,
@@ -132,6 +166,8 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
             fallback_ramp_nm_s=_positive(
                 fb.get("ramp_nm_s", 2000.0), f"{where}: [fallback].ramp_nm_s"
             ),
+            estimator=estimator,
+            estimator_seed=seed,
         )
     except ValueError as exc:
         raise EcuConfigError(f"{where}: {exc}") from exc
@@ -143,6 +179,17 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
         gc_slack_ns=_int(cyc.get("gc_slack_ms", 2), f"{where}: [cycle].gc_slack_ms", 0) * NS_PER_MS,
         source=where,
     )
+
+
+def with_particles(config: EcuConfig, n_particles: int | None) -> EcuConfig:
+    """``config`` with another particle count (``--particles``); unchanged for None."""
+    if n_particles is None:
+        return config
+    try:
+        estimator = dataclasses.replace(config.step.estimator, n_particles=n_particles)
+    except ValueError as exc:
+        raise EcuConfigError(f"--particles {n_particles}: {exc}") from exc
+    return dataclasses.replace(config, step=dataclasses.replace(config.step, estimator=estimator))
 
 
 def load_config(path: str | Path | None) -> EcuConfig:

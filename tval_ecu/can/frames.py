@@ -20,6 +20,7 @@ from tval_ecu.core.messages import (
     RainLight,
     TorqueCommand,
     TvalDiag,
+    TvalDiagEst,
     TvalEstimate,
     TvalSafety,
     TvalStatus,
@@ -154,6 +155,9 @@ _STATUS_FLAGS = (
     ("FAULT_RAIN_LIGHT", "fault_rain_light"),
     ("FAULT_OVERRUN", "fault_overrun"),
     ("FAULT_ESTIMATOR", "fault_estimator"),
+    ("EST_REINIT", "est_reinit"),
+    ("EST_MEAS_REJECTED", "est_meas_rejected"),
+    ("EST_RETRO_RESET", "est_retro_reset"),
 )
 
 
@@ -242,6 +246,25 @@ def diag_from(signals: Signals) -> TvalDiag:
         ess=_opt(signals, "ESS"),
         rx_fault_count=round(_num(signals, "RX_FAULT_COUNT")),
     )
+
+
+_DIAG_EST = (
+    ("RESAMPLE_COUNT", "resample_count"),
+    ("REINIT_COUNT", "reinit_count"),
+    ("MEAS_REJECT_COUNT", "meas_reject_count"),
+    ("RETRO_RESET_COUNT", "retro_reset_count"),
+)
+
+
+def diag_est_signals(msg: TvalDiagEst) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_DIAG_EST`` (counts saturate at the 16-bit maximum)."""
+    return {sig: min(getattr(msg, field), 0xFFFF) for sig, field in _DIAG_EST}
+
+
+def diag_est_from(signals: Signals) -> TvalDiagEst:
+    """``TVAL_DIAG_EST`` to :class:`TvalDiagEst`."""
+    counts: dict[str, Any] = {field: round(_num(signals, sig)) for sig, field in _DIAG_EST}
+    return TvalDiagEst(**counts)
 
 
 #: Decoders of the messages the ECU receives, by DBC message name.

@@ -50,6 +50,8 @@ class Received(Generic[T]):
 
     message: T | None
     status: RxStatus
+    fresh: bool = False
+    """Whether a new frame was accepted since the previous cycle."""
 
     @property
     def valid(self) -> bool:
@@ -145,6 +147,9 @@ class TvalStatus:
     fault_rain_light: bool
     fault_overrun: bool
     fault_estimator: bool
+    est_reinit: bool = False
+    est_meas_rejected: bool = False
+    est_retro_reset: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,6 +195,16 @@ class TvalDiag:
 
 
 @dataclass(frozen=True, slots=True)
+class TvalDiagEst:
+    """``TVAL_DIAG_EST``: estimator event counts since start."""
+
+    resample_count: int
+    reinit_count: int
+    meas_reject_count: int
+    retro_reset_count: int
+
+
+@dataclass(frozen=True, slots=True)
 class EcuOutputs:
     """Everything one cycle sends (the runtime picks which are due this cycle)."""
 
@@ -198,3 +213,4 @@ class EcuOutputs:
     estimate: TvalEstimate
     safety: TvalSafety
     diag: TvalDiag
+    diag_est: TvalDiagEst

@@ -1,8 +1,10 @@
 r"""The ECU step: one pure function from monitored inputs and state to outputs and state.
 
 ``ecu_step(inputs, state, params) -> (outputs, state)`` has no I/O and no clock: time
-is ``inputs.t_ns`` and the step period is ``params.period_ns``. This issue's step is the
-driver-only torque arbiter; the estimator and the TVAL controller plug in here later.
+is ``inputs.t_ns`` and the step period is ``params.period_ns``. The step runs the
+estimator (:mod:`tval_ecu.core.estimator`) on the fresh measurements with the torques it
+commanded in the previous cycle, then the driver-only torque arbiter; the TVAL controller
+plugs in between them later.
 
 Arbitration (all torques N m, FL FR RL RR):
 
@@ -33,9 +35,13 @@ Every output is clamped to the vehicle's drive and brake limits before it leaves
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+
+import numpy as np
 
 from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.estimator.filter import Estimate, EstimatorParams, Measurements, ParticleFilter
+from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.messages import (
     EcuInputs,
     EcuOutputs,
@@ -43,11 +49,12 @@ from tval_ecu.core.messages import (
     TorqueCommand,
     Torques,
     TvalDiag,
+    TvalDiagEst,
     TvalEstimate,
     TvalSafety,
     TvalStatus,
 )
-from tval_ecu.vehicle import VehicleParams
+from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 NS_PER_S = 1_000_000_000
 
@@ -55,6 +62,21 @@ NS_PER_S = 1_000_000_000
 BASE_PERIOD_NS = 10_000_000
 
 ZERO_TORQUES: Torques = (0.0, 0.0, 0.0, 0.0)
+
+#: How long an estimator event (re-initialisation, gated measurement, retrogressive
+#: reset) stays flagged on TVAL_STATUS (ns).
+EVENT_FLAG_NS = 1_000_000_000
+
+#: One-sided 95 % quantile of the standard normal: D's lower confidence bound is
+#: mean - 1.645 std for STOP_DIST_MIN.
+STOP_CONFIDENCE_Z = 1.645
+
+#: Smallest friction used for STOP_DIST_MIN (a lower bound at or below zero means "no
+#: grip known"; the distance then saturates at the signal's maximum).
+STOP_MIN_FRICTION = 0.05
+
+#: Limits of the published figures (the DBC ranges of their signals).
+STOP_DIST_MAX_M = 800.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +87,8 @@ class EcuParams:
     period_ns: int = BASE_PERIOD_NS
     fallback_hold_ns: int = 50_000_000
     fallback_ramp_nm_s: float = 2000.0
+    estimator: EstimatorParams = field(default_factory=EstimatorParams)
+    estimator_seed: int = 0
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -84,6 +108,21 @@ class EcuState:
     hold_until_ns: int = 0
     fault_active: bool = False
     driver_lost: bool = False
+    filter: ParticleFilter | None = None
+    reinit_flag_until_ns: int = -1
+    rejected_flag_until_ns: int = -1
+    retro_flag_until_ns: int = -1
+
+    @classmethod
+    def initial(cls, params: EcuParams) -> EcuState:
+        """Start-up state with the estimator allocated (its generator seeded from params).
+
+        The particle arrays are updated in place by each step (no copy of 7 x N values per
+        cycle); the state owns them.
+        """
+        model = LongitudinalModel(params.vehicle)
+        rng = np.random.default_rng(params.estimator_seed)
+        return cls(filter=ParticleFilter(model, params.estimator, rng))
 
 
 def _towards(current: Torques, target: Torques, step_nm: float) -> Torques:
@@ -175,7 +214,8 @@ def arbitrate(
         out = target
         mode = Mode.DRIVER_ONLY
     out = _clamp(out, params.vehicle)
-    new = EcuState(
+    new = replace(
+        state,
         mode=mode,
         torque_nm=out,
         hold_until_ns=hold_until,
@@ -185,15 +225,75 @@ def arbitrate(
     return out, new
 
 
+def _measurements(inputs: EcuInputs) -> Measurements:
+    ws, gn = inputs.wheel_speeds, inputs.gnss
+    speed = None
+    if gn.fresh and gn.valid and gn.message is not None and gn.message.speed_valid:
+        speed = gn.message.speed_m_s
+    wheels = None
+    if ws.fresh and ws.valid and ws.message is not None:
+        wheels = ws.message.omega_rad_s
+    return Measurements(speed, wheels)
+
+
+def _run_estimator(
+    inputs: EcuInputs, state: EcuState, params: EcuParams, sensors_ok: bool
+) -> Estimate | None:
+    """One filter step with the torques of the previous cycle (None: not running yet)."""
+    pf = state.filter
+    if pf is None:
+        return None
+    meas = _measurements(inputs)
+    if not pf.initialised:
+        if sensors_ok and meas.speed_m_s is not None and meas.wheel_speeds_rad_s is not None:
+            pf.initialise(meas)
+        return None
+    rain = inputs.rain_light
+    rain_state = rain.message.surface_state if rain.valid and rain.message is not None else None
+    t = state.torque_nm
+    return pf.step(
+        meas, 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3]), params.period_ns / NS_PER_S, rain_state
+    )
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(max(x, lo), hi)
+
+
+def _published(est: Estimate | None, valid: bool) -> tuple[TvalEstimate, TvalSafety]:
+    r"""Estimate and safety figures, limited to their DBC ranges.
+
+    Minimum stopping distance at the estimated speed, braking at the lower confidence
+    bound of the peak friction:
+
+    .. math:: d_{min} = \frac{\hat v^2}{2 g \max(\hat D - z\,\sigma_D,\ \mu_{min})}
+    """
+    if est is None or not valid:
+        return TvalEstimate.not_available(), TvalSafety.not_available()
+    estimate = TvalEstimate(
+        valid=True,
+        mu_front=_clip(est.mu_front, -2.0, 2.0),
+        mu_rear=_clip(est.mu_rear, -2.0, 2.0),
+        peak_mu=_clip(est.peak_mu, 0.0, 2.0),
+        peak_mu_std=_clip(est.peak_mu_std, 0.0, 0.5),
+        fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, 5000.0),
+    )
+    d_low = max(est.peak_mu - STOP_CONFIDENCE_Z * est.peak_mu_std, STOP_MIN_FRICTION)
+    speed = float(est.mean[0])
+    stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), 0.0, STOP_DIST_MAX_M)
+    return estimate, TvalSafety(valid=True, v_crit_m_s=None, k_us=None, stop_dist_min_m=stop)
+
+
 def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[EcuOutputs, EcuState]:
-    """One ECU cycle: arbitration, status, and the (not yet available) estimates.
+    """One ECU cycle: estimator, arbitration, status, estimates.
 
     Parameters
     ----------
     inputs
         Monitored messages, time and runtime health of this cycle.
     state
-        State after the previous cycle (``EcuState()`` at start-up).
+        State after the previous cycle (:meth:`EcuState.initial` at start-up; a state
+        without a filter runs the arbiter alone).
     params
         Step parameters.
 
@@ -205,7 +305,20 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
     target = _driver_target(inputs, params.vehicle)
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
+    est = _run_estimator(inputs, state, params, sensors_ok)
     torques, new_state = arbitrate(inputs.t_ns, target, sensors_ok, state, params)
+    t = inputs.t_ns
+    if est is not None:
+        until = t + EVENT_FLAG_NS
+        new_state = replace(
+            new_state,
+            reinit_flag_until_ns=until if est.reinitialised else state.reinit_flag_until_ns,
+            rejected_flag_until_ns=(
+                until if est.rejected_measurements else state.rejected_flag_until_ns
+            ),
+            retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
+        )
+    estimate, safety = _published(est, sensors_ok)
     h = inputs.health
     status = TvalStatus(
         mode=new_state.mode,
@@ -219,13 +332,26 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
         fault_driver_demand=target is None,
         fault_rain_light=not inputs.rain_light.valid,
         fault_overrun=h.overrun_last_cycle,
-        fault_estimator=True,
+        fault_estimator=not estimate.valid,
+        est_reinit=t < new_state.reinit_flag_until_ns,
+        est_meas_rejected=t < new_state.rejected_flag_until_ns,
+        est_retro_reset=t < new_state.retro_flag_until_ns,
+    )
+    counters = state.filter.counters if state.filter is not None else None
+    diag_est = TvalDiagEst(
+        resample_count=counters.resamples if counters else 0,
+        reinit_count=counters.reinits if counters else 0,
+        meas_reject_count=counters.rejected_measurements if counters else 0,
+        retro_reset_count=counters.retro_resets if counters else 0,
     )
     outputs = EcuOutputs(
         torque_cmd=TorqueCommand(torques),
         status=status,
-        estimate=TvalEstimate.not_available(),
-        safety=TvalSafety.not_available(),
-        diag=TvalDiag(h.step_time_us, h.overrun_count, None, h.rx_fault_count),
+        estimate=estimate,
+        safety=safety,
+        diag=TvalDiag(
+            h.step_time_us, h.overrun_count, None if est is None else est.ess, h.rx_fault_count
+        ),
+        diag_est=diag_est,
     )
     return outputs, new_state

@@ -45,6 +45,7 @@ _TX: tuple[tuple[str, Callable[[EcuOutputs], dict[str, SignalValue]]], ...] = (
     ("TVAL_ESTIMATE", lambda o: frames.estimate_signals(o.estimate)),
     ("TVAL_SAFETY", lambda o: frames.safety_signals(o.safety)),
     ("TVAL_DIAG", lambda o: frames.diag_signals(o.diag)),
+    ("TVAL_DIAG_EST", lambda o: frames.diag_est_signals(o.diag_est)),
 )
 
 
@@ -117,7 +118,7 @@ class EcuApp:
                 raise EcuSetupError(f"{name} does not list {ECU_NODE} as a receiver in {db.path}")
             self._rx[name] = self.monitor.by_name[name]
         self._typed: dict[str, tuple[int, object]] = {}
-        self.state = EcuState()
+        self.state = EcuState.initial(config.step)
         self.counters = EcuCounters()
         self.overrun_count = 0
         self._overrun_last = False
@@ -131,11 +132,13 @@ class EcuApp:
     def _received(self, name: str) -> Received[Any]:
         mon = self._rx[name]
         accepted, msg = self._typed.get(name, (0, None))
-        if mon.stats.accepted != accepted and mon.signals is not None:
+        fresh = mon.stats.accepted != accepted and mon.signals is not None
+        if fresh:
             # A new frame was accepted since the last cycle: convert it once.
+            assert mon.signals is not None
             msg = frames.ECU_RX_DECODERS[name](mon.signals)
             self._typed[name] = (mon.stats.accepted, msg)
-        return Received(msg, mon.status)
+        return Received(msg, mon.status, fresh)
 
     def cycle(self, t_ns: int) -> EcuOutputs | None:
         """Run one cycle at time ``t_ns`` (module docstring).
