@@ -317,3 +317,38 @@ def test_python_dash_m_tval_ecu_explains_its_options():
     ).stdout
     for option in ("--interface", "--channel", "--config", "--duration", "params"):
         assert option in out
+
+
+@pytest.mark.slow
+def test_passive_driving_tracks_current_friction_but_leaves_the_peak_unidentified(eudc_bus):
+    """Driver-only eudc-mixed (paper Fig. passive): mu per axle tracked, D not identified."""
+    result, _ = eudc_bus
+    ts = result.timeseries
+    est_f, est_r = ts["est_mu_front"][1:], ts["est_mu_rear"][1:]
+    # The estimate received at tick k is the friction used over tick k - 1.
+    true_f, true_r = ts["mu_front"][:-1], ts["mu_rear"][:-1]
+    surface = ts["surface_index"][:-1]
+    names = ts["surface_names"]
+    valid = np.isfinite(est_f)
+    assert valid.mean() > 0.99
+    lines = []
+    for idx in np.unique(surface):
+        m = valid & (surface == idx)
+        rmse_f = float(np.sqrt(np.mean((est_f[m] - true_f[m]) ** 2)))
+        rmse_r = float(np.sqrt(np.mean((est_r[m] - true_r[m]) ** 2)))
+        lines.append(f"surface {idx} ({names[idx]}): mu RMSE front {rmse_f:.4f} rear {rmse_r:.4f}")
+        assert rmse_f < 0.03 and rmse_r < 0.03, lines[-1]
+    print("\n".join(lines))
+    # Where the tyres stay in their linear region (|mu| below a quarter of the peak)
+    # D stays poorly identified: its standard deviation never falls below 0.1 there
+    # (the prior's is 0.40), except right after the filter has been running on snow.
+    std = ts["est_peak_mu_std"][1:]
+    linear = valid & (np.abs(true_f) < 0.25 * ts["peak_mu"][:-1])
+    linear &= np.abs(true_r) < 0.25 * ts["peak_mu"][:-1]
+    dry_or_wet = np.isin(names[surface], ["dry", "wet"])
+    print(
+        f"D std where linear: min {std[linear].min():.3f}, median {np.median(std[linear]):.3f}; "
+        f"dry/wet min {std[linear & dry_or_wet].min():.3f}"
+    )
+    assert np.median(std[linear]) > 0.15
+    assert std[linear & dry_or_wet].min() > 0.1

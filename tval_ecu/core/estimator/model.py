@@ -31,8 +31,12 @@ constant :math:`I_w v / (R^2 F_z \mu')` is about 2.5 ms at 20 m/s on dry road, 6
 
 with J the Jacobian of f in which the tyre slope :math:`\mu'` is replaced by
 :math:`\max(\mu', 0)` (its stable part; past the peak the force is treated as constant over
-the step). The 3x3 solve is done in closed form per particle (J is an arrow matrix), and
-the step is unconditionally stable for every speed and surface.
+the step). A wheel whose slip this step reduces (being unloaded) uses the chord
+:math:`\max(\mu', \mu/\kappa)` instead: on the concave Magic Formula the tangent there
+underestimates the chord to the equilibrium and the step would overshoot it (at 2 m/s
+the wheel's time constant is 40 times shorter than the step), while the chord from the
+origin bounds it, so the wheel approaches its equilibrium without crossing it. The 3x3
+solve is done in closed form per particle (J is an arrow matrix).
 """
 
 from __future__ import annotations
@@ -110,38 +114,65 @@ class LongitudinalModel:
         den = np.maximum(av, floor)
         inv_den = 1.0 / den
         above = av > floor
-        mu_f, s_f = mu_and_slope((wf * R - v) * inv_den, B, C, D, E)
-        mu_r, s_r = mu_and_slope((wr * R - v) * inv_den, B, C, D, E)
+        kappa_f = (wf * R - v) * inv_den
+        kappa_r = (wr * R - v) * inv_den
+        mu_f, s_f = mu_and_slope(kappa_f, B, C, D, E)
+        mu_r, s_r = mu_and_slope(kappa_r, B, C, D, E)
         force_f = mu_f * fz_front_n
         force_r = mu_r * fz_rear_n
         drag = self.drag_k * v * av
+        h = dt_s
         f_v = (2.0 * (force_f + force_r) - drag) / m
-        f_wf = (torque_front_nm - R * force_f - self.rolling * R * fz_front_n) / iw
-        f_wr = (torque_rear_nm - R * force_r - self.rolling * R * fz_rear_n) / iw
-
-        # Jacobian with the stable part of the tyre slope (module docstring).
-        np.maximum(s_f, 0.0, out=s_f)
-        np.maximum(s_r, 0.0, out=s_r)
+        hf_v = h * f_v
+        hf_wf = h * (torque_front_nm - R * force_f - self.rolling * R * fz_front_n) / iw
+        hf_wr = h * (torque_rear_nm - R * force_r - self.rolling * R * fz_rear_n) / iw
         # d kappa / d v: -omega R / v^2 above the floor, -1 / floor below it.
         dk_dv_f = np.where(above, -wf * R * inv_den * inv_den, -inv_den)
         dk_dv_r = np.where(above, -wr * R * inv_den * inv_den, -inv_den)
-        g_f = fz_front_n * s_f  # d F_f / d kappa
-        g_r = fz_rear_n * s_r
-        a_f, a_r = g_f * dk_dv_f, g_r * dk_dv_r  # d F / d v  (<= 0)
-        b_f, b_r = g_f * (R * inv_den), g_r * (R * inv_den)  # d F / d omega (>= 0)
-        h = dt_s
-        j11 = (2.0 / m) * (a_f + a_r) - 2.0 * self.drag_k * av / m
-        dfw = 1.0 + h * (R / iw) * b_f  # 1 - h J22
-        drw = 1.0 + h * (R / iw) * b_r  # 1 - h J33
-        # J12 = 2 b / m, J21 = -R a / I (and the rear alike).
-        c12f = h * (2.0 / m) * b_f
-        c12r = h * (2.0 / m) * b_r
-        c21f = -h * (R / iw) * a_f
-        c21r = -h * (R / iw) * a_r
-        rhs = h * f_v + c12f * (h * f_wf) / dfw + c12r * (h * f_wr) / drw
-        lhs = 1.0 - h * j11 - c12f * c21f / dfw - c12r * c21r / drw
-        dv = rhs / lhs
+        d_drag = h * 2.0 * self.drag_k * av / m
+
+        def solve(
+            slope_f: FloatArray, slope_r: FloatArray
+        ) -> tuple[FloatArray, FloatArray, FloatArray]:
+            # (I - h J) dx = h f with the arrow-shaped J, eliminated in closed form:
+            # J12 = 2 b_f / m, J21 = -R a_f / I, J22 = -R b_f / I (rear alike), with
+            # a = dF/dv = Fz s dkappa/dv <= 0 and b = dF/domega = Fz s R / den >= 0.
+            g_f = fz_front_n * slope_f
+            g_r = fz_rear_n * slope_r
+            a_f, a_r = g_f * dk_dv_f, g_r * dk_dv_r
+            b_f, b_r = g_f * (R * inv_den), g_r * (R * inv_den)
+            dfw = 1.0 + (h * R / iw) * b_f
+            drw = 1.0 + (h * R / iw) * b_r
+            c12f, c12r = (h * 2.0 / m) * b_f, (h * 2.0 / m) * b_r
+            c21f, c21r = (-h * R / iw) * a_f, (-h * R / iw) * a_r
+            lhs = 1.0 - (h * 2.0 / m) * (a_f + a_r) + d_drag
+            lhs -= c12f * c21f / dfw + c12r * c21r / drw
+            dv = (hf_v + c12f * hf_wf / dfw + c12r * hf_wr / drw) / lhs
+            return dv, (hf_wf + c21f * dv) / dfw, (hf_wr + c21r * dv) / drw
+
+        # First with the tangent slope's stable part (exact for small steps, and right
+        # when a wheel is being loaded towards and past its peak).
+        np.maximum(s_f, 0.0, out=s_f)
+        np.maximum(s_r, 0.0, out=s_r)
+        dv, dwf, dwr = solve(s_f, s_r)
+        # A wheel being unloaded (|slip| falling, or slip crossing zero) would overshoot
+        # its equilibrium with the tangent, which underestimates the chord of the concave
+        # curve: there use the chord from the origin, mu / kappa (B C D at zero slip),
+        # which bounds it.
+        new_inv = 1.0 / np.maximum(np.abs(v + dv), floor)
+        new_f = ((wf + dwf) * R - v - dv) * new_inv
+        new_r = ((wr + dwr) * R - v - dv) * new_inv
+        unload_f = new_f * kappa_f < kappa_f * kappa_f
+        unload_r = new_r * kappa_r < kappa_r * kappa_r
+        if unload_f.any() or unload_r.any():
+            bcd = B * C * D
+            small_f, small_r = np.abs(kappa_f) < 1e-9, np.abs(kappa_r) < 1e-9
+            chord_f = np.where(small_f, bcd, mu_f / np.where(small_f, 1.0, kappa_f))
+            chord_r = np.where(small_r, bcd, mu_r / np.where(small_r, 1.0, kappa_r))
+            s_f = np.where(unload_f, np.maximum(s_f, chord_f), s_f)
+            s_r = np.where(unload_r, np.maximum(s_r, chord_r), s_r)
+            dv, dwf, dwr = solve(s_f, s_r)
         particles[0] += dv
-        particles[1] += (h * f_wf + c21f * dv) / dfw
-        particles[2] += (h * f_wr + c21r * dv) / drw
+        particles[1] += dwf
+        particles[2] += dwr
         return PredictOutput(mu_f, mu_r, f_v)
