@@ -121,7 +121,8 @@ class EcuState:
         cycle); the state owns them.
         """
         model = LongitudinalModel(params.vehicle)
-        rng = np.random.default_rng(params.estimator_seed)
+        # SFC64: the fastest of numpy's bit generators for the ~3 N normals per step.
+        rng = np.random.Generator(np.random.SFC64(params.estimator_seed))
         return cls(filter=ParticleFilter(model, params.estimator, rng))
 
 
