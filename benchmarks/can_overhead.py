@@ -2,8 +2,9 @@
 
 Prints (and with ``--json FILE`` writes):
 
-1. wall time of ``tval-bench run --scenario S`` (lock-step, internal driver-only ECU, bus
-   log, no plots) and, in the same process, of the same scenario with ``--ecu none``;
+1. wall time of ``tval-bench run --scenario S --particles N`` (lock-step, internal ECU with
+   driver-only arbitration, bus log, no plots) and, in the same process, of the same
+   scenario with ``--ecu none``;
 2. the ECU's measured cost per cycle, split into bus I/O (python-can recv/send), codec
    and monitor (decode, E2E checks, encode), and the pure step;
 3. the same cycle's decode + encode work done by tval's compiled codec and by cantools'
@@ -37,7 +38,7 @@ REPO = Path(__file__).resolve().parents[1]
 ECU_TX = {0x100, 0x101, 0x102, 0x103, 0x104}
 
 
-def _cli_run(scenario: str, out: Path) -> tuple[float, dict[str, Any]]:
+def _cli_run(scenario: str, out: Path, particles: int) -> tuple[float, dict[str, Any]]:
     cmd = [
         str(REPO / ".venv" / "bin" / "tval-bench"),
         "run",
@@ -47,6 +48,8 @@ def _cli_run(scenario: str, out: Path) -> tuple[float, dict[str, Any]]:
         str(out),
         "--no-plots",
         "--quiet",
+        "--particles",
+        str(particles),
     ]
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, cwd=REPO)
@@ -136,13 +139,16 @@ def main() -> int:
     """Run the benchmark and print its figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="eudc-mixed")
+    parser.add_argument(
+        "--particles", type=int, default=10_000, help="particles of the ECU's estimator"
+    )
     parser.add_argument("--cycles", type=int, default=5000, help="cycles in the codec comparison")
     parser.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = parser.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
-        wall, summary = _cli_run(args.scenario, out)
+        wall, summary = _cli_run(args.scenario, out, args.particles)
         offline = run_offline(load_scenario(args.scenario))
         codec = _codec_comparison(out / "bus.log", args.cycles)
     bus = summary["bus"]
@@ -162,7 +168,10 @@ def main() -> int:
         "ecu_cycle_wall_us_max": bus["ecu_cycle_wall_us_max"],
         "codec_comparison": codec,
     }
-    print(f"tval-bench run --scenario {args.scenario} (lock-step, driver-only ECU, bus log):")
+    print(
+        f"tval-bench run --scenario {args.scenario} --particles {args.particles} "
+        "(lock-step, driver-only arbitration, bus log):"
+    )
     print(
         f"  whole command {wall:.2f} s; simulation loop {summary['wall_s']:.2f} s "
         f"({figures['real_time_factor']:.1f}x real time)"
