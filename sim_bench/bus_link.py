@@ -168,6 +168,12 @@ class BusLink:
         o = self.options
         try:
             self._log = FrameLog(o.log_path) if o.log_path is not None else None
+            if o.log_path is not None and o.ecu == "internal":
+                # The ECU's configuration (seed and particles included) goes next to the
+                # log, so that `tval-bench replay LOG` runs the same ECU without flags.
+                from sim_bench.replay import write_side_file
+
+                write_side_file(o.log_path, self.ecu_config)
             self._bench_bus = open_bus(
                 o.interface,
                 o.channel,

@@ -3,14 +3,17 @@
 ``tval-bench run --scenario eudc-mixed --out out/eudc-mixed`` runs the ECU in the same
 process, lock-stepped with the bench on python-can's virtual bus (deterministic, faster
 than real time), and writes timeseries.npz, summary.json, the plots and the bus log.
-Exit codes: 0 done, 2 bad input (scenario, options, DBC), 3 bus not available,
-130 interrupted (the bus log is still closed complete).
+``tval-bench replay LOG --check`` replays a logged trace through the ECU and compares the
+outputs. Exit codes: 0 done (replay: identical), 1 replay differs, 2 bad input (scenario,
+options, DBC, unreadable trace), 3 bus not available, 130 interrupted (the bus log is
+still closed complete).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import signal
 import sys
 from collections.abc import Sequence
@@ -21,6 +24,14 @@ from sim_bench.bus_link import ECU_MODES, BusOptions
 from sim_bench.buslog import LOG_FORMATS, LogFormatError
 from sim_bench.cycles import CycleError
 from sim_bench.nodes import BenchSetupError
+from sim_bench.replay import (
+    TraceError,
+    read_side_file,
+    read_trace,
+    replay,
+    write_outputs,
+    write_reference,
+)
 from sim_bench.report import write_run
 from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
@@ -90,6 +101,35 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    rep = sub.add_parser(
+        "replay",
+        help="replay a logged CAN trace through the ECU (open loop) and compare its outputs",
+    )
+    rep.add_argument("log", type=Path, help="trace: .log .asc .blf .trc .csv .mf4 (or .gz)")
+    rep.add_argument("--dbc", type=Path, default=None, help="DBC file (default: dbc/tval.dbc)")
+    rep.add_argument("--out", type=Path, default=None, help="output folder (default: none)")
+    rep.add_argument(
+        "--check",
+        action="store_true",
+        help="compare the replayed ECU frames with those in the log; exit 1 if they differ",
+    )
+    rep.add_argument(
+        "--update-ref",
+        type=Path,
+        default=None,
+        metavar="REF",
+        help="write a new reference trace: the log with its ECU frames replaced by the replay",
+    )
+    rep.add_argument(
+        "--sort", action="store_true", help="sort frames whose timestamps go backwards"
+    )
+    rep.add_argument(
+        "--ecu-config",
+        type=Path,
+        default=None,
+        help="ECU configuration TOML (default: the log's LOG.ecu.json, else built-in)",
+    )
+    rep.add_argument("--particles", type=int, default=None, help="override the particle count")
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
@@ -129,12 +169,48 @@ def _run(args: argparse.Namespace) -> RunResult:
     return run_on_bus(scenario, options, db, progress=progress)
 
 
+def _replay(args: argparse.Namespace) -> int:
+    db = load_database(args.dbc)
+    config = read_side_file(args.log) if args.ecu_config is None else load_config(args.ecu_config)
+    if config is None:
+        config = default_config()
+    config = with_particles(config, args.particles)
+    trace = read_trace(args.log, db, sort=args.sort)
+    result = replay(trace, db, config, check=args.check)
+    s = result.summary
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_outputs(args.out / "replay.log", result.outputs)
+        (args.out / "summary.json").write_text(json.dumps(s, indent=2, sort_keys=True) + "\n")
+    if args.update_ref is not None:
+        n = write_reference(args.update_ref, trace, result.outputs, config, db)
+        print(f"wrote reference {args.update_ref} ({n} frames)")
+    print(
+        f"replayed {s['input_frames_fed']} input frames in {s['ecu_cycles']} ECU cycles: "
+        f"{s['output_frames']} output frames ({s['foreign_frames']} foreign and "
+        f"{s['dlc_mismatch_frames']} wrong-length frames ignored)"
+    )
+    if args.check:
+        if result.divergence is None:
+            print(f"identical: {s['logged_output_frames']} ECU frames match the log")
+            return 0
+        print(f"DIFFERENT: {s['differing_frames']} frames differ; first: {result.divergence}")
+        return 1
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (module docstring)."""
     args = _parser().parse_args(argv)
     if args.command == "scenarios":
         print("\n".join(builtin_scenarios()))
         return 0
+    if args.command == "replay":
+        try:
+            return _replay(args)
+        except (*INPUT_ERRORS, TraceError) as exc:
+            print(f"tval-bench: error: {exc}", file=sys.stderr)
+            return 2
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = _run(args)

@@ -199,3 +199,46 @@ def load_config(path: str | Path | None) -> EcuConfig:
     file = Path(path)
     data = read_toml(file, EcuConfigError, "ECU configuration")
     return parse_config(data, file.parent, str(file))
+
+
+def config_to_dict(config: EcuConfig) -> dict[str, Any]:
+    """Everything that decides the ECU's outputs, as plain JSON-able values.
+
+    The bench writes it next to a bus log (``LOG.ecu.json``) so that a replay of the log
+    runs the same ECU without flags.
+    """
+    step = config.step
+    return {
+        "vehicle": dataclasses.asdict(step.vehicle),
+        "period_ns": step.period_ns,
+        "fallback_hold_ns": step.fallback_hold_ns,
+        "fallback_ramp_nm_s": step.fallback_ramp_nm_s,
+        "estimator": dataclasses.asdict(step.estimator),
+        "estimator_seed": step.estimator_seed,
+        "monitor": dataclasses.asdict(config.monitor),
+        "max_rx_frames": config.max_rx_frames,
+        "gc_slack_ns": config.gc_slack_ns,
+    }
+
+
+def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
+    """The inverse of :func:`config_to_dict`; a bad entry raises :class:`EcuConfigError`."""
+    try:
+        step = EcuParams(
+            vehicle=VehicleParams(**data["vehicle"]),
+            period_ns=int(data["period_ns"]),
+            fallback_hold_ns=int(data["fallback_hold_ns"]),
+            fallback_ramp_nm_s=float(data["fallback_ramp_nm_s"]),
+            estimator=EstimatorParams(**data["estimator"]),
+            estimator_seed=int(data["estimator_seed"]),
+        )
+        step.vehicle.validate(where)
+        return EcuConfig(
+            step=step,
+            monitor=MonitorParams(**data["monitor"]),
+            max_rx_frames=int(data["max_rx_frames"]),
+            gc_slack_ns=int(data["gc_slack_ns"]),
+            source=where,
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise EcuConfigError(f"{where}: not an ECU configuration record: {exc!r}") from exc
