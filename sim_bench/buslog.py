@@ -1,11 +1,12 @@
 """The bus log: every frame on the bus, in the format its file suffix names, counted.
 
-Formats are python-can's writers: ``.log`` (candump -L), ``.asc``, ``.blf``, and ``.mf4``
-when asammdf is installed. The file is opened on entry and closed on exit of a ``with``
-block, also when a Ctrl-C or SIGTERM unwinds the run, so it is always complete and
-readable (BLF and MF4 write their headers and indexes at close). ``.log`` output is a
-pure function of the frames and their timestamps, so lock-step runs give byte-identical
-files; ``.asc`` headers carry the wall-clock date and ``.blf`` files their creation time.
+Formats are python-can's writers: ``.log`` (candump -L), ``.asc``, ``.blf``, ``.trc``
+(PCAN), ``.csv``, and ``.mf4`` when asammdf is installed. The file is opened on entry and
+closed on exit of a ``with`` block, also when a Ctrl-C or SIGTERM unwinds the run, so it
+is always complete and readable (BLF and MF4 write their headers and indexes at close).
+``.log`` output is a pure function of the frames and their timestamps, so lock-step runs
+give byte-identical files; ``.asc`` headers carry the wall-clock date and ``.blf`` files
+their creation time.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from types import TracebackType
 import can
 
 #: Log formats by file suffix.
-LOG_FORMATS = (".log", ".asc", ".blf", ".mf4")
+LOG_FORMATS = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
 
 
 class LogFormatError(ValueError):

@@ -29,6 +29,7 @@ from sim_bench.replay import (
     read_side_file,
     read_trace,
     replay,
+    replay_realtime,
     write_outputs,
     write_reference,
 )
@@ -130,6 +131,13 @@ def _parser() -> argparse.ArgumentParser:
         help="ECU configuration TOML (default: the log's LOG.ecu.json, else built-in)",
     )
     rep.add_argument("--particles", type=int, default=None, help="override the particle count")
+    rep.add_argument(
+        "--realtime",
+        action="store_true",
+        help="play the inputs onto --interface/--channel at their recorded pace, for an ECU "
+        "running there (tval-ecu), and record what it sends (no --check)",
+    )
+    add_bus_arguments(rep)
     sub.add_parser("scenarios", help="list the built-in scenarios")
     return parser
 
@@ -171,6 +179,26 @@ def _run(args: argparse.Namespace) -> RunResult:
 
 def _replay(args: argparse.Namespace) -> int:
     db = load_database(args.dbc)
+    if args.realtime:
+        if args.check or args.update_ref is not None:
+            raise BenchSetupError(
+                "--realtime replays are not bit-exact: --check and --update-ref need simulated time"
+            )
+        trace = read_trace(args.log, db, sort=args.sort)
+        result = replay_realtime(trace, db, args.interface, args.channel)
+        if args.out is not None:
+            args.out.mkdir(parents=True, exist_ok=True)
+            write_outputs(args.out / "replay.log", result.outputs)
+            (args.out / "summary.json").write_text(
+                json.dumps(result.summary, indent=2, sort_keys=True) + "\n"
+            )
+        s = result.summary
+        print(
+            f"played {s['input_frames_sent']} input frames onto {args.interface}:"
+            f"{args.channel} ({s['input_frames_late_over_1ms']} late by over 1 ms); "
+            f"recorded {s['output_frames']} ECU frames"
+        )
+        return 0
     config = read_side_file(args.log) if args.ecu_config is None else load_config(args.ecu_config)
     if config is None:
         config = default_config()
@@ -211,6 +239,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (*INPUT_ERRORS, TraceError) as exc:
             print(f"tval-bench: error: {exc}", file=sys.stderr)
             return 2
+        except BusOpenError as exc:
+            print(f"tval-bench: error: {exc}", file=sys.stderr)
+            return 3
     previous = signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = _run(args)

@@ -17,6 +17,8 @@ IDs outside the DBC are ignored and counted.
 
 The ECU configuration (seed and particles included) comes from ``LOG.ecu.json``, which
 the bench writes next to every log of an internal-ECU run, so a replay needs no flags.
+:func:`replay_realtime` instead plays the inputs onto a real bus at their recorded pace,
+for an ECU running elsewhere.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ import gzip
 import json
 import re
 import struct
+import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,11 +36,11 @@ from typing import Any
 import can
 
 from sim_bench.buslog import FrameLog
-from tval_ecu.can.bus import drain
+from tval_ecu.can.bus import drain, open_bus
 from tval_ecu.can.dbc import CanDatabase, FrameError
 from tval_ecu.config import EcuConfig, EcuConfigError, config_from_dict, config_to_dict
 from tval_ecu.runtime.app import ECU_NODE, EcuApp
-from tval_ecu.runtime.clock import SimulatedClock
+from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 
 NS_PER_S = 1_000_000_000
 
@@ -221,6 +224,11 @@ def _key(msg: can.Message) -> tuple[int, int, bytes]:
     return (round(msg.timestamp * 1e6), msg.arbitration_id, bytes(msg.data))
 
 
+def _ecu_inputs(db: CanDatabase) -> set[int]:
+    """Frame IDs of the messages the ECU receives."""
+    return {c.spec.frame_id for c in db.by_name.values() if ECU_NODE in c.spec.receivers}
+
+
 def replay(
     trace: Trace,
     db: CanDatabase,
@@ -244,7 +252,7 @@ def replay(
         Virtual-bus channel used inside the replay.
     """
     ecu_out = {c.spec.frame_id for c in db.sent_by(ECU_NODE)}
-    ecu_in = {c.spec.frame_id for c in db.by_name.values() if ECU_NODE in c.spec.receivers}
+    ecu_in = _ecu_inputs(db)
     frames = trace.frames
     inputs = [(i, m) for i, m in enumerate(frames) if m.arbitration_id in ecu_in]
     if not inputs:
@@ -396,3 +404,61 @@ def write_reference(
     count = write_outputs(path, merged)
     write_side_file(path, config)
     return count
+
+
+def replay_realtime(
+    trace: Trace, db: CanDatabase, interface: str, channel: str, settle_s: float = 0.2
+) -> ReplayResult:
+    """Play the trace's ECU input frames onto a bus at their recorded pace.
+
+    An ECU on that bus (``tval-ecu --interface I --channel C``) answers; every frame the
+    ECU sends is recorded with the bus's receive time. Real time is not bit-exact, so
+    there is no check here; compare the recorded outputs by their content instead.
+    """
+    ecu_in = _ecu_inputs(db)
+    ecu_out = {c.spec.frame_id for c in db.sent_by(ECU_NODE)}
+    inputs = [m for m in trace.frames if m.arbitration_id in ecu_in]
+    if not inputs:
+        raise TraceError(f"{trace.path}: no ECU input messages in it")
+    clock = MonotonicClock()
+    bus = open_bus(interface, channel, preserve_timestamps=False)
+    recorded: list[can.Message] = []
+    late = 0
+    try:
+        start_wall = clock.now_ns()
+        start_log = _t_ns(inputs[0])
+        for m in inputs:
+            due = start_wall + (_t_ns(m) - start_log)
+            while (now := clock.now_ns()) < due:
+                got, _ = drain(bus, 10_000)
+                recorded.extend(g for g in got if g.arbitration_id in ecu_out)
+                time.sleep(min((due - now) / 1e9, 0.001))
+            if clock.now_ns() > due + 1_000_000:
+                late += 1
+            bus.send(
+                can.Message(
+                    arbitration_id=m.arbitration_id,
+                    is_extended_id=False,
+                    data=bytes(m.data),
+                    timestamp=clock.now_ns() / NS_PER_S,
+                )
+            )
+        end = clock.now_ns() + round(settle_s * NS_PER_S)
+        while clock.now_ns() < end:
+            got, _ = drain(bus, 10_000)
+            recorded.extend(g for g in got if g.arbitration_id in ecu_out)
+            time.sleep(0.001)
+    finally:
+        bus.shutdown()
+    summary: dict[str, Any] = {
+        "trace": str(trace.path),
+        "timing": "realtime",
+        "interface": interface,
+        "channel": channel,
+        "input_frames_sent": len(inputs),
+        "input_frames_late_over_1ms": late,
+        "foreign_frames": trace.foreign,
+        "dlc_mismatch_frames": trace.dlc_mismatch,
+        "output_frames": len(recorded),
+    }
+    return ReplayResult(recorded, summary, None)

@@ -43,7 +43,7 @@ def copy_with_side_file(src: Path, dst: Path, text: str | None = None) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf"])
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".trc", ".csv"])
 def test_run_log_replay_check_round_trip_is_bit_exact(tmp_path, capsys, suffix):
     log = run_bench(tmp_path, f"bus{suffix}")
     assert side_file(log).is_file()
@@ -185,3 +185,35 @@ def test_gzip_traces_are_read(candump, tmp_path, capsys):
     gz.write_bytes(gzip.compress(candump.read_bytes()))
     shutil.copy(side_file(candump), side_file(gz))
     assert bench_main(["replay", str(gz), "--check"]) == 0
+
+
+def test_realtime_replay_plays_the_inputs_to_an_ecu_on_the_bus(tmp_path, capsys):
+    import threading
+
+    from tval_ecu.config import default_config, with_particles
+    from tval_ecu.runtime.realtime import run_ecu_realtime
+
+    log = run_bench(tmp_path, "bus.log", seconds=1.5)
+    channel = "tval-replay-rt"
+    stop = threading.Event()
+    results = []
+    config = with_particles(default_config(), 300)
+    ecu = threading.Thread(
+        target=lambda: results.append(run_ecu_realtime(DB, config, "virtual", channel, stop))
+    )
+    ecu.start()
+    try:
+        out = tmp_path / "rt"
+        args = ["replay", str(log), "--realtime", "--channel", channel, "--out", str(out)]
+        t0 = time.monotonic()
+        assert bench_main(args) == 0
+        assert time.monotonic() - t0 >= 1.4  # recorded pace, not as fast as possible
+    finally:
+        stop.set()
+        ecu.join(timeout=5)
+    assert "played" in capsys.readouterr().out
+    with can.LogReader(str(out / "replay.log")) as reader:
+        ids = [m.arbitration_id for m in reader]
+    assert ids.count(DB["TVAL_TORQUE_CMD"].spec.frame_id) >= 100
+    assert results and results[0].counters.frames_received >= 400
+    assert bench_main(["replay", str(log), "--realtime", "--check"]) == 2
