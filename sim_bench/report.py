@@ -26,6 +26,8 @@ from sim_bench.cycles import KMH_PER_M_S
 from sim_bench.runner import RunResult
 
 PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
+#: Written too when an ECU was in the loop (its published estimates against the truth).
+ECU_PLOTS = ("estimate",)
 
 
 def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path]:
@@ -118,4 +120,21 @@ def write_plots(ts: dict[str, npt.NDArray[Any]], out_dir: Path) -> list[Path]:
     ax[1].set_xlabel("time (s)")
     ax[1].legend()
     save(fig, "power")
+
+    if "est_peak_mu" in ts:
+        # With an ECU in the loop: what it published, against the bench's truth.
+        fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+        d, sd = ts["est_peak_mu"], ts["est_peak_mu_std"]
+        ax[0].step(t, ts["peak_mu"], where="post", color="k", lw=1, label="D (truth)")
+        ax[0].plot(t, d, lw=0.8, label="D estimate")
+        ax[0].fill_between(t, d - 2 * sd, d + 2 * sd, alpha=0.25, label="+- 2 std")
+        ax[0].set_ylabel("peak friction D (-)")
+        ax[0].legend(loc="upper right", fontsize="small")
+        for row, axle in ((1, "front"), (2, "rear")):
+            ax[row].plot(t, ts[f"mu_{axle}"], color="k", lw=0.8, label=f"{axle} mu (truth)")
+            ax[row].plot(t, ts[f"est_mu_{axle}"], lw=0.6, label=f"{axle} mu estimate")
+            ax[row].set_ylabel(f"{axle} friction (-)")
+            ax[row].legend(loc="upper right", fontsize="small")
+        ax[2].set_xlabel("time (s)")
+        save(fig, "estimate")
     return paths

@@ -259,6 +259,7 @@ def test_bench_cli_default_is_the_internal_ecu_with_a_bus_log(tmp_path, capsys):
     assert summary["ecu"] == "internal" and summary["seed"] == 3
     assert summary["sim_s"] == pytest.approx(1.0)
     assert summary["bus"]["log"] == str(out / "bus.log")
+    assert (out / "bus.log.ecu.json").is_file()
     assert len(read_log(out / "bus.log")) == summary["bus"]["frames_logged"]
     assert "frames logged" in capsys.readouterr().out
     assert bench_main([*args, "--ecu", "external"]) == 2
@@ -352,3 +353,15 @@ def test_passive_driving_tracks_current_friction_but_leaves_the_peak_unidentifie
     )
     assert np.median(std[linear]) > 0.15
     assert std[linear & dry_or_wet].min() > 0.1
+
+
+def test_a_run_with_an_ecu_plots_its_estimates(tmp_path):
+    out = tmp_path / "plots"
+    args = ["run", "--scenario", "short-dry", "--out", str(out), "--duration", "2"]
+    assert bench_main([*args, "--particles", "300", "--quiet"]) == 0
+    for name in ("speed", "surface", "power", "estimate"):
+        assert (out / f"{name}.png").stat().st_size > 10_000, name
+    with np.load(out / "timeseries.npz") as ts:
+        valid = np.isfinite(ts["est_peak_mu"])
+        assert valid[-100:].all() and not valid[0]  # not available before the first data
+        assert np.all(ts["est_peak_mu_std"][valid] >= 0)
