@@ -15,10 +15,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 import numpy.typing as npt
 
@@ -43,6 +39,13 @@ def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path
 
 def write_plots(ts: dict[str, npt.NDArray[Any]], out_dir: Path) -> list[Path]:
     """PNG plots: speed vs reference, acceleration, slips, tyre forces, surface, power."""
+    # Imported here: matplotlib takes a quarter of a second to import (seconds under
+    # emulation) and only plotting needs it.
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     t = ts["t_s"]
     paths: list[Path] = []
 
