@@ -252,10 +252,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 3
     except KeyboardInterrupt:
-        print("tval-bench: interrupted; the bus log was closed complete", file=sys.stderr)
+        print("tval-bench: interrupted before the first tick", file=sys.stderr)
         return 130
     finally:
         signal.signal(signal.SIGTERM, previous)
+    if result.summary["interrupted"]:
+        # Ctrl-C or SIGTERM: what ran is written, marked interrupted, without plots.
+        write_run(result, args.out, plots=False)
+        print(
+            f"tval-bench: interrupted after {result.summary['sim_s']:.2f} s simulated; the bus "
+            f"log was closed complete and {args.out / 'summary.json'} says interrupted",
+            file=sys.stderr,
+        )
+        return 130
     files = write_run(result, args.out, plots=not args.no_plots)
     if not args.quiet:
         s = result.summary

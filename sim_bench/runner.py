@@ -179,80 +179,100 @@ def _simulate(
         ecu_mode = np.empty(n, dtype=np.int8)
         rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS}
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
+    interrupted = False
     with contextlib.ExitStack() as stack:
         if bus is not None:
             link = stack.enter_context(BusLink(scenario, bus[1], bus[0], tick_ns))
-        for k in range(n):
-            t_ns = k * tick_ns
-            t_s = t_ns / NS_PER_S
-            gnss_meas = wheel_meas = request = None
-            if sensors.gnss_due(t_ns):
-                gnss_meas = sensors.gnss_speed(state.speed_m_s)
-                gnss_t.append(t_s)
-                gnss_y.append(gnss_meas)
-            if sensors.wheel_speeds_due(t_ns):
-                wheel_meas = sensors.wheel_speeds(state.omega_rad_s)
-                wheel_t.append(t_s)
-                wheel_y.append(wheel_meas)
-            if t_ns % DRIVER_PERIOD_NS == 0:
-                accel_request = request = driver.accel_request(t_s, state.speed_m_s, accel)
-                driver_torque = driver_wheel_torques(accel_request, vehicle)
-            if link is None:
-                torque = driver_torque
-            else:
-                tick = link.exchange(
-                    TickInputs(t_ns, gnss_meas, wheel_meas, request, schedule.rain_sensor_at(t_ns))
-                )
-                torque = tick.torque_nm
-                rec_w["torque_driver_nm"][k] = driver_torque
-                mcu_fallback[k] = tick.mcu_fallback
-                ecu_mode[k] = tick.ecu_mode
-                if tick.estimate.valid:
-                    e = tick.estimate
-                    for key, value in zip(
-                        ESTIMATE_KEYS[:5],
-                        (e.mu_front, e.mu_rear, e.peak_mu, e.peak_mu_std, e.fmax_rear_std_n),
-                        strict=True,
-                    ):
-                        if value is not None:
-                            rec_est[key][k] = value
-                if tick.safety.valid and tick.safety.stop_dist_min_m is not None:
-                    rec_est["est_stop_dist_min_m"][k] = tick.safety.stop_dist_min_m
-            omega_start = state.omega_rad_s
-            idx = schedule.index_at(t_ns)
-            surface = schedule.changes[idx].surface
-            out = plant.advance(state, torque, surface.tyre, tick_ns)
-            accel = out.accel_m_s2
+        completed = 0
+        try:
+            for k in range(n):
+                t_ns = k * tick_ns
+                t_s = t_ns / NS_PER_S
+                gnss_meas = wheel_meas = request = None
+                if sensors.gnss_due(t_ns):
+                    gnss_meas = sensors.gnss_speed(state.speed_m_s)
+                    gnss_t.append(t_s)
+                    gnss_y.append(gnss_meas)
+                if sensors.wheel_speeds_due(t_ns):
+                    wheel_meas = sensors.wheel_speeds(state.omega_rad_s)
+                    wheel_t.append(t_s)
+                    wheel_y.append(wheel_meas)
+                if t_ns % DRIVER_PERIOD_NS == 0:
+                    accel_request = request = driver.accel_request(t_s, state.speed_m_s, accel)
+                    driver_torque = driver_wheel_torques(accel_request, vehicle)
+                if link is None:
+                    torque = driver_torque
+                else:
+                    tick = link.exchange(
+                        TickInputs(
+                            t_ns, gnss_meas, wheel_meas, request, schedule.rain_sensor_at(t_ns)
+                        )
+                    )
+                    torque = tick.torque_nm
+                    rec_w["torque_driver_nm"][k] = driver_torque
+                    mcu_fallback[k] = tick.mcu_fallback
+                    ecu_mode[k] = tick.ecu_mode
+                    if tick.estimate.valid:
+                        e = tick.estimate
+                        for key, value in zip(
+                            ESTIMATE_KEYS[:5],
+                            (e.mu_front, e.mu_rear, e.peak_mu, e.peak_mu_std, e.fmax_rear_std_n),
+                            strict=True,
+                        ):
+                            if value is not None:
+                                rec_est[key][k] = value
+                    if tick.safety.valid and tick.safety.stop_dist_min_m is not None:
+                        rec_est["est_stop_dist_min_m"][k] = tick.safety.stop_dist_min_m
+                omega_start = state.omega_rad_s
+                idx = schedule.index_at(t_ns)
+                surface = schedule.changes[idx].surface
+                out = plant.advance(state, torque, surface.tyre, tick_ns)
+                accel = out.accel_m_s2
 
-            t_end_ns = t_ns + tick_ns
-            t_end_s = t_end_ns / NS_PER_S
-            rec_f["t_s"][k] = t_end_s
-            rec_f["speed_m_s"][k] = state.speed_m_s
-            rec_f["speed_ref_m_s"][k] = cycle.speed_at(t_end_s)
-            rec_f["accel_m_s2"][k] = accel
-            rec_f["accel_request_m_s2"][k] = accel_request
-            rec_f["position_m"][k] = state.position_m
-            rec_f["heave_m"][k] = state.heave_m
-            rec_f["pitch_rad"][k] = state.pitch_rad
-            tyre = surface.tyre
-            rec_f["surface_B"][k] = tyre.B
-            rec_f["surface_C"][k] = tyre.C
-            rec_f["surface_D"][k] = tyre.D
-            rec_f["surface_E"][k] = tyre.E
-            rec_w["omega_rad_s"][k] = state.omega_rad_s
-            rec_w["slip"][k] = out.slip
-            rec_w["mu"][k] = out.mu
-            rec_w["fx_n"][k] = out.fx_n
-            rec_w["fz_n"][k] = out.fz_n
-            rec_w["torque_nm"][k] = torque
-            # Torque is held over the tick; the mean of the start and end spins gives its power.
-            wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
-            surface_index[k] = idx
-            rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
-            if k % 256 == 0:
-                bar.update(min(256, n - k))
+                t_end_ns = t_ns + tick_ns
+                t_end_s = t_end_ns / NS_PER_S
+                rec_f["t_s"][k] = t_end_s
+                rec_f["speed_m_s"][k] = state.speed_m_s
+                rec_f["speed_ref_m_s"][k] = cycle.speed_at(t_end_s)
+                rec_f["accel_m_s2"][k] = accel
+                rec_f["accel_request_m_s2"][k] = accel_request
+                rec_f["position_m"][k] = state.position_m
+                rec_f["heave_m"][k] = state.heave_m
+                rec_f["pitch_rad"][k] = state.pitch_rad
+                tyre = surface.tyre
+                rec_f["surface_B"][k] = tyre.B
+                rec_f["surface_C"][k] = tyre.C
+                rec_f["surface_D"][k] = tyre.D
+                rec_f["surface_E"][k] = tyre.E
+                rec_w["omega_rad_s"][k] = state.omega_rad_s
+                rec_w["slip"][k] = out.slip
+                rec_w["mu"][k] = out.mu
+                rec_w["fx_n"][k] = out.fx_n
+                rec_w["fz_n"][k] = out.fz_n
+                rec_w["torque_nm"][k] = torque
+                # Torque is held over the tick; the mean of the start and end spins gives its power.
+                wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
+                surface_index[k] = idx
+                rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
+                if k % 256 == 0:
+                    bar.update(min(256, n - k))
+                completed = k + 1
+        except KeyboardInterrupt:
+            # Ctrl-C or SIGTERM: stop here; the with-block still closes the bus and its log
+            # complete, and the ticks done so far are kept and reported as interrupted.
+            interrupted = True
     bar.close()
     sim_wall_s = time.perf_counter() - wall0
+    if interrupted:
+        if completed == 0:
+            raise KeyboardInterrupt("interrupted before the first tick")
+        n = completed
+        for table in (rec_f, rec_w, *((rec_est,) if link is not None else ())):
+            for key in table:
+                table[key] = table[key][:n]
+        wheel_power, surface_index, rain_code = wheel_power[:n], surface_index[:n], rain_code[:n]
+        if link is not None:
+            mcu_fallback, ecu_mode = mcu_fallback[:n], ecu_mode[:n]
 
     power, power_regen = total_power_w(wheel_power, vehicle.regen_efficiency)
     t = rec_f["t_s"]
@@ -289,6 +309,7 @@ def _simulate(
         "source": scenario.source,
         "seed": scenario.seed,
         "ecu": "none" if bus is None else bus[0].ecu,
+        "interrupted": interrupted,
         "vehicle": vehicle.label,
         "wall_s": sim_wall_s,
         "sim_s": duration,

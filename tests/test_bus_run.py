@@ -288,10 +288,15 @@ def test_sigterm_leaves_a_complete_readable_log(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
-    assert "interrupted" in err
+    assert "interrupted after" in err
     frames = read_log(log)
     assert len(frames) > 1000
     assert frames[-1].timestamp > frames[0].timestamp
+    # The run so far is written and says so; nothing sent was lost from the log.
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["interrupted"] is True and 0 < summary["sim_s"] < 400
+    bus = summary["bus"]
+    assert bus["frames_logged"] == len(frames) and bus["frames_lost"] == 0
 
 
 def test_ecu_cli_runs_on_a_bus_and_refuses_bad_input(tmp_path, capsys):
