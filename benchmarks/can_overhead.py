@@ -33,9 +33,9 @@ from cantools.autosar import compute_profile2_crc
 from sim_bench.runner import run_offline
 from sim_bench.scenario import load_scenario
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
+from tval_ecu.runtime.app import ECU_NODE
 
 REPO = Path(__file__).resolve().parents[1]
-ECU_TX = {0x100, 0x101, 0x102, 0x103, 0x104}
 
 
 def _cli_run(scenario: str, out: Path, particles: int) -> tuple[float, dict[str, Any]]:
@@ -63,11 +63,12 @@ def _codec_comparison(log: Path, cycles: int) -> dict[str, float]:
     with can.LogReader(str(log)) as reader:
         frames = list(reader)
     # Group by cycle (10 ms): what the ECU decoded (bench frames) and encoded (its own).
+    ecu_tx = db.ids_sent_by(ECU_NODE)
     by_cycle: dict[int, tuple[list[can.Message], list[can.Message]]] = {}
     for m in frames:
         k = round(m.timestamp * 100)
         rx, tx = by_cycle.setdefault(k, ([], []))
-        (tx if m.arbitration_id in ECU_TX else rx).append(m)
+        (tx if m.arbitration_id in ecu_tx else rx).append(m)
     sample = [by_cycle[k] for k in sorted(by_cycle)[:cycles]]
 
     def tval() -> None:

@@ -34,6 +34,7 @@ from sim_bench.buslog import FrameLog
 from sim_bench.driver import DRIVER_PERIOD_NS
 from sim_bench.faults import DroppingBus, DropWindow
 from sim_bench.nodes import BenchSetupError, MotorController, SensorNodes
+from sim_bench.replay import write_side_file
 from sim_bench.scenario import Scenario
 from sim_bench.sensors import period_ns_from_rate
 from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, drain, open_bus
@@ -171,8 +172,6 @@ class BusLink:
             if o.log_path is not None and o.ecu == "internal":
                 # The ECU's configuration (seed and particles included) goes next to the
                 # log, so that `tval-bench replay LOG` runs the same ECU without flags.
-                from sim_bench.replay import write_side_file
-
                 write_side_file(o.log_path, self.ecu_config)
             self._bench_bus = open_bus(
                 o.interface,

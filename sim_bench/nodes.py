@@ -21,6 +21,7 @@ from can import Message
 
 from sim_bench.driver import DriverGains
 from tval_ecu.can import frames
+from tval_ecu.can.bus import is_special
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MonitorParams, ReceiveMonitor
 from tval_ecu.core.allocation import driver_wheel_torques
@@ -167,50 +168,52 @@ class MotorController:
         self.tx = TxNode(db["MCU_STATUS"])
         self.fallback = True
         self.fallback_ticks = 0
-        self.commands_accepted = 0
+
+    @property
+    def commands_accepted(self) -> int:
+        """``TVAL_TORQUE_CMD`` frames accepted since start."""
+        return self._cmd.stats.accepted
 
     def on_frame(self, msg: Message, t_ns: int) -> None:
         """Take one frame from the bus."""
-        before = self._cmd.stats.accepted
-        self.monitor.on_frame(msg.arbitration_id, msg.data, t_ns, is_extended=msg.is_extended_id)
-        self.commands_accepted += self._cmd.stats.accepted - before
+        self.monitor.on_frame(
+            msg.arbitration_id,
+            msg.data,
+            t_ns,
+            is_extended=msg.is_extended_id,
+            is_special=is_special(msg),
+        )
 
     def torques(self, t_ns: int) -> FloatArray:
         """Torques applied from ``t_ns`` on (N m, FL FR RL RR)."""
         self.monitor.update(t_ns)
         v = self.vehicle
-        if self._cmd.status is RxStatus.OK and self._cmd.signals is not None:
+        command = self._cmd.decoded(frames.torque_cmd_from)
+        if self._cmd.status is RxStatus.OK and command is not None:
             self.fallback = False
-            cmd: FloatArray = np.array(frames.torque_cmd_from(self._cmd.signals).torque_nm)
+            cmd: FloatArray = np.array(command.torque_nm)
             np.clip(cmd, -v.max_brake_torque_nm, v.max_drive_torque_nm, out=cmd)
             return cmd
         self.fallback = True
         self.fallback_ticks += 1
-        if self._driver.status is RxStatus.OK and self._driver.signals is not None:
-            drv = frames.driver_demand_from(self._driver.signals)
-            if drv.accel_request_valid:
-                return driver_wheel_torques(drv.accel_request_m_s2, v)
+        drv = self._driver.decoded(frames.driver_demand_from)
+        if self._driver.status is RxStatus.OK and drv is not None and drv.accel_request_valid:
+            return driver_wheel_torques(drv.accel_request_m_s2, v)
         return np.zeros(4)
 
     def ecu_mode(self) -> int:
         """Mode in the last accepted ``TVAL_STATUS`` (-1: none yet)."""
-        if self._status.signals is None:
-            return -1
-        return int(frames.status_from(self._status.signals).mode)
+        status = self._status.decoded(frames.status_from)
+        return -1 if status is None else int(status.mode)
 
     def estimate(self) -> tuple[TvalEstimate, TvalSafety]:
         """Last accepted ``TVAL_ESTIMATE`` and ``TVAL_SAFETY`` (not available before)."""
-        est = (
-            frames.estimate_from(self._estimate.signals)
-            if self._estimate.signals is not None
-            else TvalEstimate.not_available()
+        est = self._estimate.decoded(frames.estimate_from)
+        saf = self._safety.decoded(frames.safety_from)
+        return (
+            TvalEstimate.not_available() if est is None else est,
+            TvalSafety.not_available() if saf is None else saf,
         )
-        saf = (
-            frames.safety_from(self._safety.signals)
-            if self._safety.signals is not None
-            else TvalSafety.not_available()
-        )
-        return est, saf
 
     def status_frame(self, t_ns: int) -> Message:
         """``MCU_STATUS`` for the torques just chosen."""

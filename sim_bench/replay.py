@@ -224,11 +224,6 @@ def _key(msg: can.Message) -> tuple[int, int, bytes]:
     return (round(msg.timestamp * 1e6), msg.arbitration_id, bytes(msg.data))
 
 
-def _ecu_inputs(db: CanDatabase) -> set[int]:
-    """Frame IDs of the messages the ECU receives."""
-    return {c.spec.frame_id for c in db.by_name.values() if ECU_NODE in c.spec.receivers}
-
-
 def replay(
     trace: Trace,
     db: CanDatabase,
@@ -251,8 +246,8 @@ def replay(
     channel
         Virtual-bus channel used inside the replay.
     """
-    ecu_out = {c.spec.frame_id for c in db.sent_by(ECU_NODE)}
-    ecu_in = _ecu_inputs(db)
+    ecu_out = db.ids_sent_by(ECU_NODE)
+    ecu_in = db.ids_received_by(ECU_NODE)
     frames = trace.frames
     inputs = [(i, m) for i, m in enumerate(frames) if m.arbitration_id in ecu_in]
     if not inputs:
@@ -376,7 +371,7 @@ def write_reference(
     The replayed frames of time t take the place of the logged ECU frames of time t, so
     the order the ECU saw its inputs in is kept; the configuration goes to the side file.
     """
-    ecu_out = {c.spec.frame_id for c in db.sent_by(ECU_NODE)}
+    ecu_out = db.ids_sent_by(ECU_NODE)
     groups: dict[int, list[can.Message]] = {}
     for m in outputs:
         groups.setdefault(_t_ns(m), []).append(m)
@@ -415,8 +410,8 @@ def replay_realtime(
     ECU sends is recorded with the bus's receive time. Real time is not bit-exact, so
     there is no check here; compare the recorded outputs by their content instead.
     """
-    ecu_in = _ecu_inputs(db)
-    ecu_out = {c.spec.frame_id for c in db.sent_by(ECU_NODE)}
+    ecu_in = db.ids_received_by(ECU_NODE)
+    ecu_out = db.ids_sent_by(ECU_NODE)
     inputs = [m for m in trace.frames if m.arbitration_id in ecu_in]
     if not inputs:
         raise TraceError(f"{trace.path}: no ECU input messages in it")

@@ -287,6 +287,18 @@ class CanDatabase:
         """Codecs of the messages a node transmits, in frame-ID order."""
         return tuple(c for c in self.by_name.values() if node in c.spec.senders)
 
+    def ids_sent_by(self, node: str) -> frozenset[int]:
+        """Frame IDs of the messages a node transmits."""
+        return frozenset(c.spec.frame_id for c in self.sent_by(node))
+
+    def ids_received_by(self, node: str) -> frozenset[int]:
+        """Frame IDs of the messages that list a node as a receiver."""
+        return frozenset(c.spec.frame_id for c in self.specs_for(node))
+
+    def specs_for(self, node: str) -> tuple[MessageCodec, ...]:
+        """Codecs of the messages a node receives, in frame-ID order."""
+        return tuple(c for c in self.by_name.values() if node in c.spec.receivers)
+
 
 def _attribute(message: cantools.database.Message, name: str) -> int | None:
     attrs = message.dbc.attributes if message.dbc is not None else {}

@@ -22,11 +22,16 @@ apart (they are normal on a shared bus).
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 from tval_ecu.can.dbc import CanDatabase, DecodedValue, FrameError, FrameFault, MessageCodec
 from tval_ecu.can.e2e import COUNTER_MODULO
 from tval_ecu.core.messages import RxStatus
+
+T = TypeVar("T")
+SignalMap = Mapping[str, DecodedValue]
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,6 +81,9 @@ class MessageMonitor:
         self._valid = False
         self._timed_out = False
         self._status = RxStatus.NEVER_RECEIVED
+        self._accepted_at_update = 0
+        self._fresh = False
+        self._decoded: tuple[int, Callable[[SignalMap], Any], Any] | None = None
 
     def on_frame(self, data: bytes | bytearray, t_ns: int) -> FrameFault | None:
         """Check and take one frame; returns the fault that rejected it, or None."""
@@ -115,6 +123,8 @@ class MessageMonitor:
 
     def update(self, t_ns: int) -> RxStatus:
         """Apply the timeout at ``t_ns`` and return the message's status."""
+        self._fresh = self.stats.accepted != self._accepted_at_update
+        self._accepted_at_update = self.stats.accepted
         last = self.last_accept_ns
         if last is None:
             self._status = (
@@ -135,6 +145,22 @@ class MessageMonitor:
         else:
             self._status = RxStatus.RECOVERING
         return self._status
+
+    @property
+    def fresh(self) -> bool:
+        """Whether a frame was accepted between the last two :meth:`update` calls."""
+        return self._fresh
+
+    def decoded(self, decoder: Callable[[SignalMap], T]) -> T | None:
+        """The last accepted frame as a typed message, converted once per accepted frame."""
+        if self.signals is None:
+            return None
+        cached = self._decoded
+        if cached is None or cached[0] != self.stats.accepted or cached[1] is not decoder:
+            cached = (self.stats.accepted, decoder, decoder(self.signals))
+            self._decoded = cached
+        value: T = cached[2]
+        return value
 
     @property
     def status(self) -> RxStatus:
@@ -158,11 +184,7 @@ class ReceiveMonitor:
 
     def __init__(self, db: CanDatabase, node: str, params: MonitorParams) -> None:
         self.node = node
-        self.monitors = {
-            c.spec.frame_id: MessageMonitor(c, params)
-            for c in db.by_name.values()
-            if node in c.spec.receivers
-        }
+        self.monitors = {c.spec.frame_id: MessageMonitor(c, params) for c in db.specs_for(node)}
         self.by_name = {m.codec.spec.name: m for m in self.monitors.values()}
         self._known = frozenset(db.by_id)
         self.unknown_frames = 0

@@ -137,9 +137,13 @@ def _towards(current: Torques, target: Torques, step_nm: float) -> Torques:
     )
 
 
+def _clip(x: float, lo: float, hi: float) -> float:
+    return min(max(x, lo), hi)
+
+
 def _clamp(torques: Torques, vehicle: VehicleParams) -> Torques:
     hi, lo = vehicle.max_drive_torque_nm, -vehicle.max_brake_torque_nm
-    a, b, c, d = (min(max(x, lo), hi) for x in torques)
+    a, b, c, d = (_clip(x, lo, hi) for x in torques)
     return (a, b, c, d)
 
 
@@ -255,10 +259,6 @@ def _run_estimator(
     return pf.step(
         meas, 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3]), params.period_ns / NS_PER_S, rain_state
     )
-
-
-def _clip(x: float, lo: float, hi: float) -> float:
-    return min(max(x, lo), hi)
 
 
 def _published(est: Estimate | None, valid: bool) -> tuple[TvalEstimate, TvalSafety]:

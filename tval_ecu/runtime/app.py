@@ -117,7 +117,6 @@ class EcuApp:
             if name not in self.monitor.by_name:
                 raise EcuSetupError(f"{name} does not list {ECU_NODE} as a receiver in {db.path}")
             self._rx[name] = self.monitor.by_name[name]
-        self._typed: dict[str, tuple[int, object]] = {}
         self.state = EcuState.initial(config.step)
         self.counters = EcuCounters()
         self.overrun_count = 0
@@ -131,14 +130,7 @@ class EcuApp:
 
     def _received(self, name: str) -> Received[Any]:
         mon = self._rx[name]
-        accepted, msg = self._typed.get(name, (0, None))
-        fresh = mon.stats.accepted != accepted and mon.signals is not None
-        if fresh:
-            # A new frame was accepted since the last cycle: convert it once.
-            assert mon.signals is not None
-            msg = frames.ECU_RX_DECODERS[name](mon.signals)
-            self._typed[name] = (mon.stats.accepted, msg)
-        return Received(msg, mon.status, fresh)
+        return Received(mon.decoded(frames.ECU_RX_DECODERS[name]), mon.status, mon.fresh)
 
     def cycle(self, t_ns: int) -> EcuOutputs | None:
         """Run one cycle at time ``t_ns`` (module docstring).

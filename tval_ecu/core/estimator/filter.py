@@ -51,6 +51,7 @@ from tval_ecu.core.estimator.smc import (
     regularization_factor,
     systematic_resample,
     weighted_mean_cov,
+    weighted_mean_var,
 )
 from tval_ecu.core.prior import PRIOR_BOX
 
@@ -238,7 +239,7 @@ class ParticleFilter:
                 items.append((1 if i < 2 else 2, y, p.wheel_speed_variance_rad2_s2))
         if not items:
             return [], 0
-        mean, var = _mean_var(self.particles[STATE_ROWS], weights)
+        mean, var = weighted_mean_var(self.particles[STATE_ROWS], weights)
         used = [
             (row, y, r)
             for row, y, r in items
@@ -336,7 +337,7 @@ class ParticleFilter:
             c.resamples += 1
             resampled = True
 
-        mean, cov_diag = _mean_var(x, weights)
+        mean, cov_diag = weighted_mean_var(x, weights)
         self._accel_m_s2 = float(accel @ weights)
         d_mean, d_var = float(mean[D_ROW]), float(cov_diag[D_ROW])
         return Estimate(
@@ -372,9 +373,3 @@ def log_likelihood(states: FloatArray, items: list[_Item]) -> FloatArray:
         d = states[row] - y
         ll -= (0.5 / r) * d * d
     return ll
-
-
-def _mean_var(particles: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
-    mean = particles @ weights
-    second = (particles * particles) @ weights
-    return mean, np.maximum(second - mean * mean, 0.0)

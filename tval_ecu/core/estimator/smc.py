@@ -72,6 +72,16 @@ def weighted_mean_cov(particles: FloatArray, weights: FloatArray) -> tuple[Float
     return mean, cov
 
 
+def weighted_mean_var(particles: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
+    r"""Weighted mean and per-row variance of an (n, N) cloud (no covariance, cheaper).
+
+    .. math:: \bar x = \sum_i W^i x^i, \qquad \sigma^2 = \max(\sum_i W^i (x^i)^2 - \bar x^2, 0)
+    """
+    mean = particles @ weights
+    second = (particles * particles) @ weights
+    return mean, np.maximum(second - mean * mean, 0.0)
+
+
 def regularization_factor(cov: FloatArray, floor_sd: FloatArray, bandwidth: float) -> FloatArray:
     r"""Lower-triangular factor of the kernel covariance :math:`h^2 \Sigma`.
 
