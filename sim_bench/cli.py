@@ -16,6 +16,7 @@ import dataclasses
 import json
 import signal
 import sys
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from types import FrameType
@@ -142,11 +143,7 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _raise_interrupt(signum: int, frame: FrameType | None) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
-
-
-def _run(args: argparse.Namespace) -> RunResult:
+def _run(args: argparse.Namespace, stop: threading.Event) -> RunResult:
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
         if not args.duration > 0.0:
@@ -158,7 +155,7 @@ def _run(args: argparse.Namespace) -> RunResult:
     if args.ecu == "none":
         if args.log is not None or args.realtime:
             raise BenchSetupError("--ecu none has no bus: --log and --realtime need an ECU")
-        return run_offline(scenario, progress=progress)
+        return run_offline(scenario, progress=progress, stop=stop)
     config = None
     if args.ecu_config is not None or args.particles is not None:
         base = load_config(args.ecu_config) if args.ecu_config is not None else None
@@ -174,7 +171,7 @@ def _run(args: argparse.Namespace) -> RunResult:
         log_path=args.log if args.log is not None else args.out / "bus.log",
         ecu_config=config,
     )
-    return run_on_bus(scenario, options, db, progress=progress)
+    return run_on_bus(scenario, options, db, progress=progress, stop=stop)
 
 
 def _replay(args: argparse.Namespace) -> int:
@@ -242,9 +239,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         except BusOpenError as exc:
             print(f"tval-bench: error: {exc}", file=sys.stderr)
             return 3
-    previous = signal.signal(signal.SIGTERM, _raise_interrupt)
+    # SIGINT and SIGTERM end the run at the next tick boundary, so the bus log and the
+    # counts stay consistent (frames logged == frames sent).
+    stop = threading.Event()
+
+    def _on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        result = _run(args)
+        result = _run(args, stop)
     except INPUT_ERRORS as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2
@@ -255,7 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("tval-bench: interrupted before the first tick", file=sys.stderr)
         return 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     if result.summary["interrupted"]:
         # Ctrl-C or SIGTERM: what ran is written, marked interrupted, without plots.
         write_run(result, args.out, plots=False)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -63,7 +64,10 @@ def make_rngs(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
 
 
 def run_offline(
-    scenario: Scenario, substep_ns: int = DEFAULT_SUBSTEP_NS, progress: bool = False
+    scenario: Scenario,
+    substep_ns: int = DEFAULT_SUBSTEP_NS,
+    progress: bool = False,
+    stop: threading.Event | None = None,
 ) -> RunResult:
     """Run a scenario with the driver's torques applied directly (``--ecu none``).
 
@@ -75,13 +79,17 @@ def run_offline(
         Plant integration step (ns).
     progress
         Show a progress bar (on a terminal).
+    stop
+        Checked between ticks: when set, the run ends there and is reported as
+        interrupted (the CLI sets it on SIGINT and SIGTERM, so that no tick, and no frame
+        on its way to the log, is cut in half).
 
     Returns
     -------
     RunResult
         Time series and summary (see :mod:`sim_bench.report` for the file layout).
     """
-    return _simulate(scenario, substep_ns, progress, None)
+    return _simulate(scenario, substep_ns, progress, None, stop)
 
 
 def run_on_bus(
@@ -90,6 +98,7 @@ def run_on_bus(
     db: CanDatabase | None = None,
     substep_ns: int = DEFAULT_SUBSTEP_NS,
     progress: bool = False,
+    stop: threading.Event | None = None,
 ) -> RunResult:
     """Run a scenario with the ECU in the loop over CAN (``--ecu internal|external``).
 
@@ -101,7 +110,7 @@ def run_on_bus(
         ECU mode, bus, timing, log file and injected faults.
     db
         Compiled DBC (default: :func:`~tval_ecu.can.dbc.load_database`).
-    substep_ns, progress
+    substep_ns, progress, stop
         As for :func:`run_offline`.
 
     Returns
@@ -111,7 +120,7 @@ def run_on_bus(
         ``mcu_fallback``, ``ecu_mode``) and the bus figures under ``summary["bus"]``.
     """
     return _simulate(
-        scenario, substep_ns, progress, (options, db if db is not None else load_database())
+        scenario, substep_ns, progress, (options, db if db is not None else load_database()), stop
     )
 
 
@@ -120,6 +129,7 @@ def _simulate(
     substep_ns: int,
     progress: bool,
     bus: tuple[BusOptions, CanDatabase] | None,
+    stop: threading.Event | None,
 ) -> RunResult:
     wall0 = time.perf_counter()
     vehicle = scenario.vehicle
@@ -186,6 +196,9 @@ def _simulate(
         completed = 0
         try:
             for k in range(n):
+                if stop is not None and stop.is_set():
+                    interrupted = True
+                    break
                 t_ns = k * tick_ns
                 t_s = t_ns / NS_PER_S
                 gnss_meas = wheel_meas = request = None
@@ -258,8 +271,8 @@ def _simulate(
                     bar.update(min(256, n - k))
                 completed = k + 1
         except KeyboardInterrupt:
-            # Ctrl-C or SIGTERM: stop here; the with-block still closes the bus and its log
-            # complete, and the ticks done so far are kept and reported as interrupted.
+            # Ctrl-C without a stop event: stop here; the with-block still closes the bus
+            # and its log, and the ticks done so far are kept and reported as interrupted.
             interrupted = True
     bar.close()
     sim_wall_s = time.perf_counter() - wall0
