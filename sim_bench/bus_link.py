@@ -40,7 +40,7 @@ from sim_bench.sensors import period_ns_from_rate
 from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, drain, open_bus
 from tval_ecu.can.dbc import CanDatabase
 from tval_ecu.config import EcuConfig, default_config
-from tval_ecu.core.messages import TvalEstimate, TvalSafety
+from tval_ecu.core.messages import TvalEstimate, TvalLearning, TvalSafety, TvalStatus
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
@@ -102,6 +102,8 @@ class TickOutputs:
     ecu_mode: int
     estimate: TvalEstimate
     safety: TvalSafety
+    status: TvalStatus | None
+    learning: TvalLearning
 
 
 @dataclass(slots=True)
@@ -282,7 +284,9 @@ class BusLink:
         if self.mcu.tx.due(t):
             self._send(self.mcu.status_frame(t))
         est, saf = self.mcu.estimate()
-        return TickOutputs(torque, self.mcu.fallback, self.mcu.ecu_mode(), est, saf)
+        status = self.mcu.status()
+        mode = -1 if status is None else int(status.mode)
+        return TickOutputs(torque, self.mcu.fallback, mode, est, saf, status, self.mcu.learning())
 
     # -- figures ------------------------------------------------------------------------
 

@@ -1,7 +1,8 @@
 """The bus log: every frame on the bus, in the format its file suffix names, counted.
 
 Formats are python-can's writers: ``.log`` (candump -L), ``.asc``, ``.blf``, ``.trc``
-(PCAN), ``.csv``, and ``.mf4`` when asammdf is installed. The file is opened on entry and
+(PCAN), ``.csv``, and ``.mf4`` when asammdf is installed; a text format's name may end in
+``.gz`` (``bus.log.gz``) for a gzip-compressed file. The file is opened on entry and
 closed on exit of a ``with`` block, also when a Ctrl-C or SIGTERM unwinds the run, so it
 is always complete and readable (BLF and MF4 write their headers and indexes at close).
 ``.log`` output is a pure function of the frames and their timestamps, so lock-step runs
@@ -17,8 +18,9 @@ from types import TracebackType
 
 import can
 
-#: Log formats by file suffix.
+#: Log formats by file suffix (the text ones may also end in .gz: gzip-compressed).
 LOG_FORMATS = (".log", ".asc", ".blf", ".trc", ".csv", ".mf4")
+TEXT_FORMATS = (".log", ".asc", ".trc", ".csv")
 
 
 class LogFormatError(ValueError):
@@ -31,6 +33,14 @@ class FrameLog:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         suffix = self.path.suffix.lower()
+        if suffix == ".gz":
+            # python-can gzips its text formats when the name ends in .gz.
+            inner = Path(self.path.stem).suffix.lower()
+            if inner not in TEXT_FORMATS:
+                raise LogFormatError(
+                    f"log file {self.path}: .gz compresses the text formats {TEXT_FORMATS} only"
+                )
+            suffix = inner
         if suffix not in LOG_FORMATS:
             raise LogFormatError(
                 f"log file {self.path}: unknown suffix {suffix!r}; use one of {LOG_FORMATS}"

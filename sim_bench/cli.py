@@ -34,12 +34,20 @@ from sim_bench.replay import (
     write_outputs,
     write_reference,
 )
-from sim_bench.report import write_run
+from sim_bench.report import comparison, write_run
 from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.config import EcuConfigError, default_config, load_config, with_particles
+from tval_ecu.config import (
+    EcuConfigError,
+    default_config,
+    load_config,
+    parse_policy,
+    with_particles,
+    with_policy,
+)
+from tval_ecu.core.controller.tval import POLICY_NAMES, TvalPolicy
 from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.vehicle import VehicleConfigError
 
@@ -101,6 +109,19 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="particles of the internal ECU's estimator (default 10000); fewer is faster",
     )
+    run.add_argument(
+        "--tval-policy",
+        choices=POLICY_NAMES,
+        default=None,
+        help="internal ECU's controller: regulated (default: TVAL), always_on (torque "
+        "vectoring without regulation) or passive (driver only, estimator running)",
+    )
+    run.add_argument(
+        "--baselines",
+        action="store_true",
+        help="also run the other two policies on the same scenario and seed (into "
+        "OUT/baselines/POLICY) and put the three side by side in OUT/summary.json",
+    )
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     rep = sub.add_parser(
@@ -143,7 +164,12 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _run(args: argparse.Namespace, stop: threading.Event) -> RunResult:
+def _run(
+    args: argparse.Namespace,
+    stop: threading.Event,
+    policy: TvalPolicy | None = None,
+    out: Path | None = None,
+) -> RunResult:
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
         if not args.duration > 0.0:
@@ -156,19 +182,32 @@ def _run(args: argparse.Namespace, stop: threading.Event) -> RunResult:
         if args.log is not None or args.realtime:
             raise BenchSetupError("--ecu none has no bus: --log and --realtime need an ECU")
         return run_offline(scenario, progress=progress, stop=stop)
+    if policy is None and args.tval_policy is not None:
+        policy = parse_policy(args.tval_policy, "--tval-policy")
+    if args.ecu != "internal" and (policy is not None or args.baselines):
+        raise BenchSetupError(
+            "--tval-policy and --baselines configure the internal ECU (--ecu internal)"
+        )
     config = None
-    if args.ecu_config is not None or args.particles is not None:
+    if args.ecu_config is not None or args.particles is not None or policy is not None:
         base = load_config(args.ecu_config) if args.ecu_config is not None else None
-        config = with_particles(
-            base if base is not None else default_config(scenario.vehicle), args.particles
+        config = with_policy(
+            with_particles(
+                base if base is not None else default_config(scenario.vehicle), args.particles
+            ),
+            policy,
         )
     db = load_database(args.dbc)
+    if out is not None:
+        log_path = out / "bus.log"
+    else:
+        log_path = args.log if args.log is not None else args.out / "bus.log"
     options = BusOptions(
         ecu=args.ecu,
         interface=args.interface,
         channel=args.channel,
         realtime=args.realtime,
-        log_path=args.log if args.log is not None else args.out / "bus.log",
+        log_path=log_path,
         ecu_config=config,
     )
     return run_on_bus(scenario, options, db, progress=progress, stop=stop)
@@ -247,8 +286,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         stop.set()
 
     previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    baselines: dict[str, RunResult] = {}
     try:
         result = _run(args, stop)
+        if args.baselines and not result.summary["interrupted"]:
+            main_policy = result.summary["tval_policy"]
+            for name in POLICY_NAMES:
+                if name == main_policy or stop.is_set():
+                    continue
+                out = args.out / "baselines" / name
+                out.mkdir(parents=True, exist_ok=True)
+                baselines[name] = _run(args, stop, TvalPolicy(name), out)
+                write_run(baselines[name], out, plots=not args.no_plots)
+            result.summary["comparison"] = comparison(result, baselines)
     except INPUT_ERRORS as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2

@@ -32,7 +32,9 @@ from tval_ecu.core.messages import (
     RainLight,
     RxStatus,
     TvalEstimate,
+    TvalLearning,
     TvalSafety,
+    TvalStatus,
     WheelSpeeds,
 )
 from tval_ecu.vehicle import VehicleParams
@@ -165,6 +167,7 @@ class MotorController:
         self._status = self.monitor.by_name["TVAL_STATUS"]
         self._estimate = self.monitor.by_name["TVAL_ESTIMATE"]
         self._safety = self.monitor.by_name["TVAL_SAFETY"]
+        self._learning = self.monitor.by_name["TVAL_LEARNING"]
         self.tx = TxNode(db["MCU_STATUS"])
         self.fallback = True
         self.fallback_ticks = 0
@@ -203,8 +206,17 @@ class MotorController:
 
     def ecu_mode(self) -> int:
         """Mode in the last accepted ``TVAL_STATUS`` (-1: none yet)."""
-        status = self._status.decoded(frames.status_from)
+        status = self.status()
         return -1 if status is None else int(status.mode)
+
+    def status(self) -> TvalStatus | None:
+        """Last accepted ``TVAL_STATUS`` (None: none yet)."""
+        return self._status.decoded(frames.status_from)
+
+    def learning(self) -> TvalLearning:
+        """Last accepted ``TVAL_LEARNING`` (not available before)."""
+        msg = self._learning.decoded(frames.learning_from)
+        return TvalLearning.not_available() if msg is None else msg
 
     def estimate(self) -> tuple[TvalEstimate, TvalSafety]:
         """Last accepted ``TVAL_ESTIMATE`` and ``TVAL_SAFETY`` (not available before)."""

@@ -12,6 +12,7 @@ FL, FR, RL, RR and the sensor samples. ``summary.json`` holds at least ``wall_s`
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +27,74 @@ PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
 ECU_PLOTS = ("estimate",)
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` with every non-finite float replaced by None (JSON has no NaN or inf)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+#: Figures of a run that ``summary.json["comparison"]`` lays side by side.
+COMPARISON_KEYS = (
+    "mean_power_kw",
+    "mean_power_regen_kw",
+    "energy_kwh",
+    "energy_regen_kwh",
+    "speed_error_max_kmh",
+    "speed_error_rms_kmh",
+)
+
+
+def headline(summary: dict[str, Any]) -> dict[str, Any]:
+    """The figures of one run that the comparison shows."""
+    out: dict[str, Any] = {k: summary.get(k) for k in COMPARISON_KEYS}
+    tval = summary.get("tval")
+    if tval is not None:
+        out["active_time_s"] = tval["active_time_s"]
+        out["cycle_count"] = tval["cycle_count"]
+        out["d_error_end_abs_max_pct_by_surface"] = tval["d_error_end_abs_max_pct_by_surface"]
+        out["identified_after_full_median_s"] = tval["identified_after_full_median_s"]
+        out["fmax_rear_std_reduction_min_pct"] = tval["fmax_rear_std_reduction_min_pct"]
+        out["accel_error_active_m_s2"] = tval["accel_error_active_m_s2"]
+        out["stability_inhibition_count"] = len(tval["stability_inhibitions"])
+    return out
+
+
+def comparison(main: RunResult, baselines: dict[str, RunResult]) -> dict[str, Any]:
+    """Headline figures of the main run and its baselines, keyed by TVAL policy.
+
+    With a passive (driver-only) run among them, the ratios of mean power against it are
+    added (``power_ratio_vs_passive``, and ``regen_power_ratio_vs_passive_no_regen``:
+    with regeneration against the driver-only run without it, the paper's 1.93 vs 6.84).
+    """
+    runs = {main.summary["tval_policy"]: main.summary}
+    runs.update({name: r.summary for name, r in baselines.items()})
+    out = {name: headline(summary) for name, summary in runs.items()}
+    passive = runs.get("passive")
+    if passive is not None and passive["mean_power_kw"] > 0:
+        for name, summary in runs.items():
+            out[name]["power_ratio_vs_passive"] = (
+                summary["mean_power_kw"] / passive["mean_power_kw"]
+            )
+            out[name]["regen_power_ratio_vs_passive_no_regen"] = (
+                summary["mean_power_regen_kw"] / passive["mean_power_kw"]
+            )
+    return out
+
+
 def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path]:
     """Write a run's files into ``out_dir`` (created if needed); return their paths."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "timeseries.npz", out_dir / "summary.json"]
     np.savez_compressed(written[0], **result.timeseries)  # type: ignore[arg-type]
-    written[1].write_text(json.dumps(result.summary, indent=2, sort_keys=True) + "\n", "utf-8")
+    written[1].write_text(
+        json.dumps(json_safe(result.summary), indent=2, sort_keys=True, allow_nan=False) + "\n",
+        "utf-8",
+    )
     if plots:
         written += write_plots(result.timeseries, out_dir)
     return written

@@ -24,10 +24,11 @@ import numpy as np
 import numpy.typing as npt
 from tqdm import tqdm
 
-from sim_bench.bus_link import BusLink, BusOptions, TickInputs
+from sim_bench.bus_link import BusLink, BusOptions, TickInputs, TickOutputs
 from sim_bench.cycles import KMH_PER_M_S
 from sim_bench.driver import DRIVER_PERIOD_NS, PIDriver
 from sim_bench.energy import cumulative_energy_j, total_power_w, wheel_power_w
+from sim_bench.learning import learning_figures
 from sim_bench.plant import DEFAULT_SUBSTEP_NS, VehiclePlant
 from sim_bench.scenario import Scenario
 from sim_bench.sensors import NS_PER_S, SensorModel
@@ -46,6 +47,22 @@ ESTIMATE_KEYS = (
     "est_peak_mu_std",
     "est_fmax_rear_std_n",
     "est_stop_dist_min_m",
+    "est_v_crit_m_s",
+    "est_k_us",
+    "est_fmax_rear_n",
+    "est_fmax_rear_std_fine_n",
+    "est_energy_ratio",
+    "est_dcee_increment_nm",
+)
+
+#: The ECU's TVAL_STATUS as the bench received it (blend weight, request flags; -1/NaN
+#: before the first frame).
+STATUS_KEYS = (
+    "ecu_blend_weight",
+    "ecu_req_energy",
+    "ecu_req_stability",
+    "ecu_req_availability",
+    "ecu_req_active",
 )
 
 
@@ -124,6 +141,36 @@ def run_on_bus(
     )
 
 
+def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -> None:
+    """Store what TVAL_SAFETY, TVAL_LEARNING and TVAL_STATUS said at tick ``k``."""
+    saf = tick.safety
+    if saf.valid:
+        for key, value in (
+            ("est_stop_dist_min_m", saf.stop_dist_min_m),
+            ("est_v_crit_m_s", saf.v_crit_m_s),
+            ("est_k_us", saf.k_us),
+        ):
+            if value is not None:
+                rec[key][k] = value
+    lrn = tick.learning
+    if lrn.valid:
+        for key, value in (
+            ("est_fmax_rear_n", lrn.fmax_rear_n),
+            ("est_fmax_rear_std_fine_n", lrn.fmax_rear_std_n),
+            ("est_energy_ratio", lrn.energy_ratio),
+            ("est_dcee_increment_nm", lrn.dcee_increment_nm),
+        ):
+            if value is not None:
+                rec[key][k] = value
+    st = tick.status
+    if st is not None:
+        rec["ecu_blend_weight"][k] = st.blend_weight
+        rec["ecu_req_energy"][k] = st.req_energy
+        rec["ecu_req_stability"][k] = st.req_stability
+        rec["ecu_req_availability"][k] = st.req_availability
+        rec["ecu_req_active"][k] = st.req_active
+
+
 def _simulate(
     scenario: Scenario,
     substep_ns: int,
@@ -187,7 +234,7 @@ def _simulate(
         rec_w["torque_driver_nm"] = np.empty((n, 4))
         mcu_fallback = np.empty(n, dtype=np.int8)
         ecu_mode = np.empty(n, dtype=np.int8)
-        rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS}
+        rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS + STATUS_KEYS}
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
     interrupted = False
     with contextlib.ExitStack() as stack:
@@ -234,8 +281,7 @@ def _simulate(
                         ):
                             if value is not None:
                                 rec_est[key][k] = value
-                    if tick.safety.valid and tick.safety.stop_dist_min_m is not None:
-                        rec_est["est_stop_dist_min_m"][k] = tick.safety.stop_dist_min_m
+                    _record_ecu_figures(rec_est, k, tick)
                 omega_start = state.omega_rad_s
                 idx = schedule.index_at(t_ns)
                 surface = schedule.changes[idx].surface
@@ -342,4 +388,8 @@ def _simulate(
     }
     if link is not None:
         summary["bus"] = link.summary()
+        summary["tval_policy"] = (
+            link.ecu_config.step.policy.value if link.options.ecu == "internal" else None
+        )
+        summary["tval"] = learning_figures(ts, vehicle)
     return RunResult(ts, summary)

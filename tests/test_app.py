@@ -6,6 +6,7 @@ import pytest
 from tval_ecu.can import frames
 from tval_ecu.can.dbc import load_database
 from tval_ecu.config import default_config, with_particles
+from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.core.messages import DriverDemand, GnssSpeed, Mode, RainLight, WheelSpeeds
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import EcuApp
@@ -60,13 +61,14 @@ def test_messages_go_out_at_their_dbc_cycle_times(buses):
         send_inputs(bench, k, counters)
         app.cycle(k * P)
         ids_by_cycle.append(sorted(m.arbitration_id for m in received(bench)))
-    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105]
+    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106]
     assert ids_by_cycle[1] == [0x100, 0x101]
-    assert ids_by_cycle[2] == [0x100, 0x101, 0x102, 0x103]
+    assert ids_by_cycle[2] == [0x100, 0x101, 0x102, 0x103, 0x106]
     assert ids_by_cycle[10] == ids_by_cycle[0]
-    assert app.counters.frames_sent == 40 * 2 + 20 * 2 + 4 * 2
-    # GNSS and rain/light every 100 ms: valid after 3 frames (k = 20), then DRIVER_ONLY.
-    assert app.state.mode is Mode.DRIVER_ONLY
+    assert app.counters.frames_sent == 40 * 2 + 20 * 3 + 4 * 2
+    # GNSS and rain/light every 100 ms: valid after 3 frames (k = 20), then the normal
+    # modes (driver only, or TVAL ramping up on the fresh belief).
+    assert app.state.mode in NORMAL_MODES
     assert app.monitor.fault_count == 0
 
 
@@ -91,7 +93,7 @@ def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, mon
     send_inputs(bench, 4, counters)
     assert app.cycle(4 * P) is not None
     sent = received(bench)
-    assert [m.arbitration_id for m in sent] == [0x100, 0x101, 0x102, 0x103]
+    assert [m.arbitration_id for m in sent] == [0x100, 0x101, 0x102, 0x103, 0x106]
     # The alive counter continues from the last frame actually sent.
     cmd = DB["TVAL_TORQUE_CMD"]
     assert cmd.decode(sent[0].data)[1] == 3

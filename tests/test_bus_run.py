@@ -26,7 +26,8 @@ from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
 from tval_ecu.cli import main as ecu_main
-from tval_ecu.config import default_config, with_particles
+from tval_ecu.config import default_config, with_particles, with_policy
+from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.messages import Mode
 from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
 
@@ -47,16 +48,17 @@ def read_log(path):
 TEST_PARTICLES = 2000
 
 
-def options(**kwargs):
+def options(policy=TvalPolicy.REGULATED, **kwargs):
     scenario_vehicle = load_scenario("eudc-mixed").vehicle
-    config = with_particles(default_config(scenario_vehicle), TEST_PARTICLES)
+    config = with_policy(with_particles(default_config(scenario_vehicle), TEST_PARTICLES), policy)
     return BusOptions(ecu_config=config, **kwargs)
 
 
 @pytest.fixture(scope="module")
 def eudc_bus(tmp_path_factory):
+    """The whole cycle with the passive ECU: driver only, the estimator running."""
     log = tmp_path_factory.mktemp("eudc") / "bus.log"
-    return run_on_bus(load_scenario("eudc-mixed"), options(log_path=log)), log
+    return run_on_bus(load_scenario("eudc-mixed"), options(TvalPolicy.PASSIVE, log_path=log)), log
 
 
 @pytest.mark.slow
@@ -159,6 +161,7 @@ def test_the_log_decodes_with_cantools_every_frame_with_good_counters(short_logs
         "RAIN_LIGHT": n // 10,
         "TVAL_DIAG": n // 10,
         "TVAL_DIAG_EST": n // 10,
+        "TVAL_LEARNING": n // 2,
     }
     est = [
         CANTOOLS.decode_message(m.arbitration_id, m.data)

@@ -143,8 +143,8 @@ def test_out_of_range_nan_missing_and_unknown_signals_raise_naming_them():
     ok = {"TORQUE_FL": 0.0, "TORQUE_FR": 0.0, "TORQUE_RL": 0.0, "TORQUE_RR": 0.0}
     codec.encode(ok)
     for bad, pattern in (
-        ({**ok, "TORQUE_RL": 1000.6}, "TORQUE_RL of message TVAL_TORQUE_CMD"),
-        ({**ok, "TORQUE_FR": -3001.0}, "TORQUE_FR"),
+        ({**ok, "TORQUE_RL": 1500.6}, "TORQUE_RL of message TVAL_TORQUE_CMD"),
+        ({**ok, "TORQUE_FR": -2501.0}, "TORQUE_FR"),
         ({**ok, "TORQUE_FL": float("nan")}, "TORQUE_FL"),
         ({k: v for k, v in ok.items() if k != "TORQUE_RR"}, "TORQUE_RR .* has no value"),
         ({**ok, "TORQUE_XX": 1.0}, "unknown signal"),

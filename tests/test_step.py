@@ -24,6 +24,7 @@ VEHICLE = load_vehicle()
 PARAMS = EcuParams(vehicle=VEHICLE, fallback_hold_ns=50_000_000, fallback_ramp_nm_s=2000.0)
 P = PARAMS.period_ns
 RAMP = 20.0  # N m per 10 ms step at 2000 N m/s
+RATE = VEHICLE.max_torque_rate_nm_s * P / 1e9  # the motor: 200 N m per 10 ms step
 OK = RxStatus.OK
 
 
@@ -65,10 +66,20 @@ def test_start_up_ramps_to_the_driver_then_passes_it_through():
     steps = int(np.ceil(target[0] / RAMP))
     assert outs[steps - 1].torque_cmd.torque_nm == target
     assert outs[steps - 1].status.mode is Mode.DRIVER_ONLY
+    # Driver-only: a pass-through, as fast as the motor's torque rate allows.
+    k = 100
     for a in (-3.0, 0.2, 2.5):
-        out, state = ecu_step(inputs(100, a), state, PARAMS)
-        assert out.torque_cmd.torque_nm == drv(a)  # driver-only: a pass-through
-        assert out.status.mode is Mode.DRIVER_ONLY
+        prev = state.torque_nm
+        for _ in range(20):
+            out, state = ecu_step(inputs(k, a), state, PARAMS)
+            k += 1
+            step = max(abs(x - y) for x, y in zip(out.torque_cmd.torque_nm, prev, strict=True))
+            assert step <= RATE + 1e-9
+            assert out.status.mode is Mode.DRIVER_ONLY
+            prev = out.torque_cmd.torque_nm
+            if prev == drv(a):
+                break
+        assert out.torque_cmd.torque_nm == drv(a)
 
 
 def test_sensor_fault_holds_then_ramps_to_the_driver_exactly_in_time():
@@ -99,14 +110,17 @@ def test_gnss_validity_bit_counts_as_a_gnss_fault():
 
 
 @pytest.mark.parametrize("how", ["timeout", "validity_bit"])
-def test_invalid_driver_request_cuts_drive_at_once(how):
+def test_invalid_driver_request_cuts_drive_as_fast_as_the_motor_allows(how):
     state = synced_state(1.0)
-    bad = (
-        inputs(100, driver=RxStatus.TIMEOUT) if how == "timeout" else inputs(100, accel_valid=False)
-    )
-    out, state = ecu_step(bad, state, PARAMS)
-    assert out.torque_cmd.torque_nm == (0.0, 0.0, 0.0, 0.0)
-    assert out.status.mode is Mode.NO_DRIVER_DEMAND and out.status.fault_driver_demand
+    drive = state.torque_nm[0]
+    assert drive > RATE  # one cycle cannot cut it: two do
+    for k, expected in ((100, drive - RATE), (101, 0.0)):
+        bad = (
+            inputs(k, driver=RxStatus.TIMEOUT) if how == "timeout" else inputs(k, accel_valid=False)
+        )
+        out, state = ecu_step(bad, state, PARAMS)
+        assert out.torque_cmd.torque_nm == pytest.approx((expected, expected, 0.0, 0.0))
+        assert out.status.mode is Mode.NO_DRIVER_DEMAND and out.status.fault_driver_demand
 
 
 def test_invalid_driver_request_while_braking_holds_then_releases_the_brake():

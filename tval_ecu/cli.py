@@ -19,7 +19,8 @@ from types import FrameType
 
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.config import EcuConfigError, load_config, with_particles
+from tval_ecu.config import EcuConfigError, load_config, parse_policy, with_particles, with_policy
+from tval_ecu.core.controller.tval import POLICY_NAMES
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.runtime.realtime import run_ecu_realtime
@@ -53,6 +54,13 @@ def _parser() -> argparse.ArgumentParser:
         type=int,
         default=None,
         help="particles of the estimator (default: the config's, 10000); fewer is faster",
+    )
+    parser.add_argument(
+        "--tval-policy",
+        choices=POLICY_NAMES,
+        default=None,
+        help="regulated (default: TVAL), always_on (torque vectoring without regulation) or "
+        "passive (driver only, estimator running)",
     )
     sub = parser.add_subparsers(dest="command", required=False)
     params = sub.add_parser(
@@ -95,6 +103,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     try:
         config = with_particles(load_config(args.config), args.particles)
+        if args.tval_policy is not None:
+            config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
         db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
     except (EcuConfigError, DbcError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)

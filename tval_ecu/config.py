@@ -4,6 +4,10 @@ Tables and keys (defaults in brackets)::
 
     vehicle = "path/to/vehicle.toml"    # [built-in sedan]; relative to this file
     dbc = "path/to/tval.dbc"            # [dbc/tval.dbc or $TVAL_DBC]; relative to this file
+    tuning = "path/to/tuning.toml"      # [built-in tval_tuning.toml]; relative to this file
+
+    [tval]
+    policy = "regulated"                # regulated | always_on | passive (baselines)
 
     [cycle]
     period_ms = 10                      # base period; every DBC cycle time is a multiple
@@ -42,6 +46,8 @@ from pathlib import Path
 from typing import Any
 
 from tval_ecu.can.monitor import MonitorParams
+from tval_ecu.core.controller.tuning import TuningError, TvalTuning, load_tuning
+from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.estimator.filter import EstimatorParams
 from tval_ecu.core.step import EcuParams
 from tval_ecu.tomlfile import read_toml
@@ -72,11 +78,16 @@ class EcuConfig:
 
 
 def default_config(vehicle: VehicleParams | None = None) -> EcuConfig:
-    """The configuration used when no file is given."""
-    return EcuConfig(step=EcuParams(vehicle=vehicle if vehicle is not None else load_vehicle()))
+    """The configuration used when no file is given (built-in vehicle and tuning)."""
+    return EcuConfig(
+        step=EcuParams(
+            vehicle=vehicle if vehicle is not None else load_vehicle(), tuning=load_tuning()
+        )
+    )
 
 
 _KEYS: dict[str, tuple[str, ...]] = {
+    "tval": ("policy",),
     "cycle": ("period_ms", "max_rx_frames", "gc_slack_ms"),
     "fallback": ("hold_ms", "ramp_nm_s"),
     "monitor": ("timeout_periods", "max_counter_delta", "errors_to_invalid", "frames_to_recover"),
@@ -110,7 +121,7 @@ def _positive(value: object, where: str) -> float:
 
 def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConfig:
     """Build an :class:`EcuConfig` from parsed TOML (paths relative to ``base_dir``)."""
-    allowed = {"vehicle", "dbc", *_KEYS}
+    allowed = {"vehicle", "dbc", "tuning", *_KEYS}
     for key in data:
         if key not in allowed:
             raise EcuConfigError(f"{where}: unknown entry {key!r}; allowed: {sorted(allowed)}")
@@ -125,7 +136,7 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
         tables[table] = section
 
     paths: dict[str, Path | None] = {}
-    for key in ("vehicle", "dbc"):
+    for key in ("vehicle", "dbc", "tuning"):
         value = data.get(key)
         if value is not None and not isinstance(value, str):
             raise EcuConfigError(f"{where}: {key} must be a path string")
@@ -134,6 +145,11 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
         vehicle = load_vehicle(paths["vehicle"])
     except VehicleConfigError as exc:
         raise EcuConfigError(f"{where}: vehicle: {exc}") from exc
+    try:
+        tuning = load_tuning(paths["tuning"])
+    except TuningError as exc:
+        raise EcuConfigError(f"{where}: tuning: {exc}") from exc
+    policy = parse_policy(tables["tval"].get("policy", "regulated"), f"{where}: [tval].policy")
 
     cyc, fb, mon, est = tables["cycle"], tables["fallback"], tables["monitor"], tables["estimator"]
     period_ms = _int(cyc.get("period_ms", 10), f"{where}: [cycle].period_ms", 1)
@@ -168,6 +184,8 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
             ),
             estimator=estimator,
             estimator_seed=seed,
+            tuning=tuning,
+            policy=policy,
         )
     except ValueError as exc:
         raise EcuConfigError(f"{where}: {exc}") from exc
@@ -190,6 +208,21 @@ def with_particles(config: EcuConfig, n_particles: int | None) -> EcuConfig:
     except ValueError as exc:
         raise EcuConfigError(f"--particles {n_particles}: {exc}") from exc
     return dataclasses.replace(config, step=dataclasses.replace(config.step, estimator=estimator))
+
+
+def parse_policy(value: object, where: str) -> TvalPolicy:
+    """A TVAL policy name (``regulated``, ``always_on``, ``passive``)."""
+    names = [p.value for p in TvalPolicy]
+    if not isinstance(value, str) or value not in names:
+        raise EcuConfigError(f"{where} = {value!r} must be one of {names}")
+    return TvalPolicy(value)
+
+
+def with_policy(config: EcuConfig, policy: TvalPolicy | None) -> EcuConfig:
+    """``config`` with another TVAL policy (``--tval-policy``); unchanged for None."""
+    if policy is None:
+        return config
+    return dataclasses.replace(config, step=dataclasses.replace(config.step, policy=policy))
 
 
 def load_config(path: str | Path | None) -> EcuConfig:
@@ -215,6 +248,8 @@ def config_to_dict(config: EcuConfig) -> dict[str, Any]:
         "fallback_ramp_nm_s": step.fallback_ramp_nm_s,
         "estimator": dataclasses.asdict(step.estimator),
         "estimator_seed": step.estimator_seed,
+        "tuning": dataclasses.asdict(step.tuning),
+        "policy": step.policy.value,
         "monitor": dataclasses.asdict(config.monitor),
         "max_rx_frames": config.max_rx_frames,
         "gc_slack_ns": config.gc_slack_ns,
@@ -231,6 +266,8 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
             fallback_ramp_nm_s=float(data["fallback_ramp_nm_s"]),
             estimator=EstimatorParams(**data["estimator"]),
             estimator_seed=int(data["estimator_seed"]),
+            tuning=_tuning_from(data["tuning"]),
+            policy=TvalPolicy(data["policy"]),
         )
         step.vehicle.validate(where)
         return EcuConfig(
@@ -242,3 +279,9 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise EcuConfigError(f"{where}: not an ECU configuration record: {exc!r}") from exc
+
+
+def _tuning_from(data: Mapping[str, Any]) -> TvalTuning:
+    values = dict(data)
+    values["increments_nm"] = tuple(float(x) for x in values["increments_nm"])
+    return TvalTuning(**values)

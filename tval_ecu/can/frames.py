@@ -22,6 +22,7 @@ from tval_ecu.core.messages import (
     TvalDiag,
     TvalDiagEst,
     TvalEstimate,
+    TvalLearning,
     TvalSafety,
     TvalStatus,
     WheelSpeeds,
@@ -265,6 +266,28 @@ def diag_est_from(signals: Signals) -> TvalDiagEst:
     """``TVAL_DIAG_EST`` to :class:`TvalDiagEst`."""
     counts: dict[str, Any] = {field: round(_num(signals, sig)) for sig, field in _DIAG_EST}
     return TvalDiagEst(**counts)
+
+
+def learning_signals(msg: TvalLearning) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_LEARNING`` (None values go out as SNA)."""
+    return {
+        "LEARNING_VALID": int(msg.valid),
+        "FMAX_REAR": msg.fmax_rear_n,
+        "FMAX_REAR_STD_FINE": msg.fmax_rear_std_n,
+        "ENERGY_RATIO": msg.energy_ratio,
+        "DCEE_INCREMENT": msg.dcee_increment_nm,
+    }
+
+
+def learning_from(signals: Signals) -> TvalLearning:
+    """``TVAL_LEARNING`` to :class:`TvalLearning`."""
+    return TvalLearning(
+        valid=_flag(signals, "LEARNING_VALID"),
+        fmax_rear_n=_opt(signals, "FMAX_REAR"),
+        fmax_rear_std_n=_opt(signals, "FMAX_REAR_STD_FINE"),
+        energy_ratio=_opt(signals, "ENERGY_RATIO"),
+        dcee_increment_nm=_opt(signals, "DCEE_INCREMENT"),
+    )
 
 
 #: Decoders of the messages the ECU receives, by DBC message name.

@@ -24,7 +24,13 @@ SURFACE_STATES = ("dry", "rain", "snow")
 
 
 class Mode(enum.IntEnum):
-    """Arbitration mode (value table ``TvalMode`` of ``TVAL_STATUS.MODE``)."""
+    """Arbitration mode (value table ``TvalMode`` of ``TVAL_STATUS.MODE``).
+
+    ``TVAL_RAMP_UP`` / ``TVAL_RAMP_DOWN``: w1 between 0 and 1, rising or falling;
+    ``TVAL_ACTIVE``: w1 = 1; ``TVAL_INHIBITED``: the energy switch asks for active
+    learning but the stability or availability check (``REQ_*`` flags) forbids it.
+    ``FALLBACK_*`` is the degraded mode, with its fault on the ``FAULT_*`` flags.
+    """
 
     INIT = 0
     DRIVER_ONLY = 1
@@ -32,6 +38,9 @@ class Mode(enum.IntEnum):
     FALLBACK_HOLD = 3
     FALLBACK_RAMP = 4
     NO_DRIVER_DEMAND = 5
+    TVAL_RAMP_UP = 6
+    TVAL_RAMP_DOWN = 7
+    TVAL_INHIBITED = 8
 
 
 class RxStatus(enum.Enum):
@@ -185,6 +194,22 @@ class TvalSafety:
 
 
 @dataclass(frozen=True, slots=True)
+class TvalLearning:
+    """``TVAL_LEARNING``: active-learning figures; all None while ``valid`` is False."""
+
+    valid: bool
+    fmax_rear_n: float | None
+    fmax_rear_std_n: float | None
+    energy_ratio: float | None
+    dcee_increment_nm: float | None
+
+    @classmethod
+    def not_available(cls) -> TvalLearning:
+        """Sent while no controller runs: invalid, every value SNA."""
+        return cls(False, None, None, None, None)
+
+
+@dataclass(frozen=True, slots=True)
 class TvalDiag:
     """``TVAL_DIAG``: ECU timing and health (ESS None while no filter runs)."""
 
@@ -214,3 +239,4 @@ class EcuOutputs:
     safety: TvalSafety
     diag: TvalDiag
     diag_est: TvalDiagEst
+    learning: TvalLearning = TvalLearning(False, None, None, None, None)

@@ -3,13 +3,17 @@ r"""The ECU step: one pure function from monitored inputs and state to outputs a
 ``ecu_step(inputs, state, params) -> (outputs, state)`` has no I/O and no clock: time
 is ``inputs.t_ns`` and the step period is ``params.period_ns``. The step runs the
 estimator (:mod:`tval_ecu.core.estimator`) on the fresh measurements with the torques it
-commanded in the previous cycle, then the driver-only torque arbiter; the TVAL controller
-plugs in between them later.
+commanded in the previous cycle, then the TVAL controller
+(:mod:`tval_ecu.core.controller`) on the updated belief, then the torque arbiter.
 
 Arbitration (all torques N m, FL FR RL RR):
 
 - Target: the driver's torques from ``ACCEL_REQUEST``
-  (:func:`~tval_ecu.core.allocation.driver_wheel_torques`).
+  (:func:`~tval_ecu.core.allocation.driver_wheel_torques`), blended with the TVAL
+  action, :math:`U_{veh} = w_1 U_{tv} + (1 - w_1) U_{driver}` (eq. linmapweight). TVAL
+  may act only in the normal modes (``DRIVER_ONLY`` and the ``TVAL_*`` modes), with
+  valid wheel speeds, GNSS and driver demand and a valid estimate; otherwise its request
+  counter is cleared (w1 = 0) and the fallbacks below bring the torques to the driver's.
 - ``INIT``: until every required input has been valid; the output ramps from zero to
   the target (no TVAL action exists yet to hold).
 - ``DRIVER_ONLY``: the output is the target.
@@ -19,8 +23,12 @@ Arbitration (all torques N m, FL FR RL RR):
   ``DRIVER_ONLY`` again (with the fault flags still showing). The same ramp is used to
   rejoin the driver after a ``NO_DRIVER_DEMAND`` episode, so the torque never steps.
 - ``NO_DRIVER_DEMAND``: the driver's request itself is invalid (frame invalid or its
-  validity bit clear). Drive torque is cut to zero at once (coasting is safe); brake
-  torque is held for ``fallback_hold_ns`` and then ramped to zero.
+  validity bit clear). Drive torque is cut to zero as fast as the motor allows
+  (coasting is safe); brake torque is held for ``fallback_hold_ns`` and then ramped to
+  zero.
+- The mode reported in the normal modes follows w1: ``TVAL_RAMP_UP`` / ``TVAL_RAMP_DOWN``
+  while it moves, ``TVAL_ACTIVE`` at 1, ``TVAL_INHIBITED`` when the energy switch asks
+  for learning that stability or availability forbids, else ``DRIVER_ONLY``.
 
 The ramp of one step moves each wheel torque towards its target by at most
 :math:`\dot T_{max} \Delta t`:
@@ -29,7 +37,8 @@ The ramp of one step moves each wheel torque towards its target by at most
 
     T_{k+1} = T_k + \mathrm{clip}(T^{*} - T_k,\ -\dot T_{max}\Delta t,\ \dot T_{max}\Delta t)
 
-Every output is clamped to the vehicle's drive and brake limits before it leaves.
+Every output is clamped to the vehicle's drive and brake limits and moves by at most
+the motor's torque rate (``max_torque_rate_nm_s``) per cycle before it leaves.
 """
 
 from __future__ import annotations
@@ -40,6 +49,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.controller.tuning import TvalTuning
+from tval_ecu.core.controller.tval import TvalDecision, TvalPolicy, TvalState, tval_step
 from tval_ecu.core.estimator.filter import Estimate, EstimatorParams, Measurements, ParticleFilter
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.messages import (
@@ -51,9 +62,11 @@ from tval_ecu.core.messages import (
     TvalDiag,
     TvalDiagEst,
     TvalEstimate,
+    TvalLearning,
     TvalSafety,
     TvalStatus,
 )
+from tval_ecu.core.tyre import slip_ratio
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 NS_PER_S = 1_000_000_000
@@ -77,6 +90,23 @@ STOP_MIN_FRICTION = 0.05
 
 #: Limits of the published figures (the DBC ranges of their signals).
 STOP_DIST_MAX_M = 800.0
+K_US_LIMIT = 3.0
+V_CRIT_MAX_M_S = 150.0
+FMAX_REAR_MAX_N = 8000.0
+FMAX_STD_FINE_MAX_N = 655.0
+ENERGY_RATIO_MAX = 40.0
+DCEE_INCREMENT_MAX_NM = 100.0
+
+#: Modes in which TVAL may act (the others are start-up and the fallbacks).
+NORMAL_MODES = frozenset(
+    {
+        Mode.DRIVER_ONLY,
+        Mode.TVAL_ACTIVE,
+        Mode.TVAL_RAMP_UP,
+        Mode.TVAL_RAMP_DOWN,
+        Mode.TVAL_INHIBITED,
+    }
+)
 
 
 @dataclass(frozen=True, slots=True)
@@ -89,6 +119,8 @@ class EcuParams:
     fallback_ramp_nm_s: float = 2000.0
     estimator: EstimatorParams = field(default_factory=EstimatorParams)
     estimator_seed: int = 0
+    tuning: TvalTuning = field(default_factory=TvalTuning)
+    policy: TvalPolicy = TvalPolicy.REGULATED
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -112,6 +144,7 @@ class EcuState:
     reinit_flag_until_ns: int = -1
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
+    tval: TvalState = field(default_factory=TvalState)
 
     @classmethod
     def initial(cls, params: EcuParams) -> EcuState:
@@ -170,20 +203,22 @@ def arbitrate(
     state: EcuState,
     params: EcuParams,
 ) -> tuple[Torques, EcuState]:
-    """Driver-only torque arbitration (module docstring): torques out and the new state.
+    """Torque arbitration (module docstring): torques out and the new state.
 
     Parameters
     ----------
     t_ns
         Time of this step (ns).
     target
-        The driver's torques, or None when the driver's request is invalid.
+        The torques wanted in the normal modes (the driver's, blended with TVAL's), or
+        None when the driver's request is invalid.
     sensors_ok
         Whether the required sensor inputs (wheel speeds, GNSS) are valid.
     state, params
         Arbiter state and parameters.
     """
     ramp_nm = params.fallback_ramp_nm_s * params.period_ns / NS_PER_S
+    rate_nm = params.vehicle.max_torque_rate_nm_s * params.period_ns / NS_PER_S
     prev = state.torque_nm
 
     if target is None:
@@ -192,6 +227,7 @@ def arbitrate(
             hold_until = t_ns + params.fallback_hold_ns
         cut: Torques = (min(prev[0], 0.0), min(prev[1], 0.0), min(prev[2], 0.0), min(prev[3], 0.0))
         out = cut if t_ns < hold_until else _towards(cut, ZERO_TORQUES, ramp_nm)
+        out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
         mode = Mode.INIT if state.mode is Mode.INIT else Mode.NO_DRIVER_DEMAND
         new = replace(state, mode=mode, torque_nm=out, hold_until_ns=hold_until, driver_lost=True)
         return out, new
@@ -200,7 +236,7 @@ def arbitrate(
     hold_until = state.hold_until_ns
     if mode is Mode.INIT:
         out = _towards(prev, target, ramp_nm)
-        if sensors_ok and out == target:
+        if sensors_ok and out == _clamp(target, params.vehicle):
             mode = Mode.DRIVER_ONLY
     elif state.driver_lost:
         # The driver is back: rejoin the request on the ramp, never with a step.
@@ -218,7 +254,7 @@ def arbitrate(
     else:
         out = target
         mode = Mode.DRIVER_ONLY
-    out = _clamp(out, params.vehicle)
+    out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
     new = replace(
         state,
         mode=mode,
@@ -261,16 +297,26 @@ def _run_estimator(
     )
 
 
-def _published(est: Estimate | None, valid: bool) -> tuple[TvalEstimate, TvalSafety]:
-    r"""Estimate and safety figures, limited to their DBC ranges.
+def _published(
+    est: Estimate | None, decision: TvalDecision | None, valid: bool
+) -> tuple[TvalEstimate, TvalSafety, TvalLearning]:
+    r"""Estimate, safety and learning figures, limited to their DBC ranges.
 
     Minimum stopping distance at the estimated speed, braking at the lower confidence
     bound of the peak friction:
 
     .. math:: d_{min} = \frac{\hat v^2}{2 g \max(\hat D - z\,\sigma_D,\ \mu_{min})}
+
+    The critical speed and the understeer gradient are those of the TVAL action (SNA
+    while no controller decision exists); an understeering car has no critical speed
+    (UNLIMITED).
     """
     if est is None or not valid:
-        return TvalEstimate.not_available(), TvalSafety.not_available()
+        return (
+            TvalEstimate.not_available(),
+            TvalSafety.not_available(),
+            TvalLearning.not_available(),
+        )
     estimate = TvalEstimate(
         valid=True,
         mu_front=_clip(est.mu_front, -2.0, 2.0),
@@ -282,11 +328,107 @@ def _published(est: Estimate | None, valid: bool) -> tuple[TvalEstimate, TvalSaf
     d_low = max(est.peak_mu - STOP_CONFIDENCE_Z * est.peak_mu_std, STOP_MIN_FRICTION)
     speed = float(est.mean[0])
     stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), 0.0, STOP_DIST_MAX_M)
-    return estimate, TvalSafety(valid=True, v_crit_m_s=None, k_us=None, stop_dist_min_m=stop)
+    v_crit: float | None = None
+    k_us: float | None = None
+    learning = TvalLearning.not_available()
+    if decision is not None:
+        k_us = _clip(decision.k_us, -K_US_LIMIT, K_US_LIMIT)
+        v_crit = (
+            math.inf if decision.k_us >= 0.0 else _clip(decision.v_crit_m_s, 0.0, V_CRIT_MAX_M_S)
+        )
+        d = decision.dcee
+        ratio = d.s2_now_n2 / d.s2_pred_n2 if d.s2_pred_n2 > 0.0 else ENERGY_RATIO_MAX
+        learning = TvalLearning(
+            valid=True,
+            fmax_rear_n=_clip(est.fmax_rear_mean_n, 0.0, FMAX_REAR_MAX_N),
+            fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, FMAX_STD_FINE_MAX_N),
+            energy_ratio=_clip(ratio, 0.0, ENERGY_RATIO_MAX),
+            dcee_increment_nm=_clip(d.increment_nm, -DCEE_INCREMENT_MAX_NM, DCEE_INCREMENT_MAX_NM),
+        )
+    safety = TvalSafety(valid=True, v_crit_m_s=v_crit, k_us=k_us, stop_dist_min_m=stop)
+    return estimate, safety, learning
+
+
+def _controller(
+    inputs: EcuInputs,
+    est: Estimate | None,
+    state: EcuState,
+    params: EcuParams,
+    sensors_ok: bool,
+    target: Torques | None,
+) -> tuple[TvalDecision | None, TvalState]:
+    """Run the TVAL controller when there is a belief and a driver request to work with."""
+    pf = state.filter
+    drv = inputs.driver.message
+    if est is None or pf is None or drv is None or target is None:
+        return None, replace(state.tval, count=0)
+    road_changed = est.reinitialised or est.retro_reset
+    allowed = (
+        sensors_ok
+        and inputs.driver.valid
+        and drv.accel_request_valid
+        and state.mode in NORMAL_MODES
+        and not road_changed
+    )
+    tval_state = state.tval
+    if road_changed:
+        # The belief the TVAL action was built on is gone: drop the action (at the
+        # motor's rate) and start the DCEE again from the driver's torques.
+        tval_state = TvalState(rear_nm=target[2], front_nm=target[0])
+    fz_f, fz_r = pf.model.wheel_loads_n(est.accel_m_s2)
+    return tval_step(
+        pf.particles,
+        pf.weights(),
+        est.peak_mu,
+        pf.model,
+        fz_f,
+        fz_r,
+        drv.accel_request_m_s2,
+        target,
+        est.mu_rear * est.fz_rear_n,
+        0.5 * (state.torque_nm[2] + state.torque_nm[3]),
+        _measured_rear_slip(inputs, float(est.mean[0]), pf.model.radius_m),
+        allowed,
+        tval_state,
+        params.tuning,
+        params.policy,
+        params.period_ns,
+        params.estimator.wheel_speed_variance_rad2_s2,
+    )
+
+
+def _measured_rear_slip(inputs: EcuInputs, speed_m_s: float, radius_m: float) -> float:
+    """Rear slip ratio from this cycle's wheel speeds and the estimated speed (NaN: none)."""
+    ws = inputs.wheel_speeds
+    if not (ws.fresh and ws.valid and ws.message is not None):
+        return math.nan
+    omega = 0.5 * (ws.message.omega_rad_s[2] + ws.message.omega_rad_s[3])
+    slip = float(slip_ratio(omega, speed_m_s, radius_m))
+    return slip if math.isfinite(slip) else math.nan
+
+
+def _blended(target: Torques | None, decision: TvalDecision | None) -> Torques | None:
+    if target is None or decision is None or decision.weight <= 0.0:
+        return target
+    return decision.vehicle_nm
+
+
+def _tval_mode(mode: Mode, decision: TvalDecision | None, policy: TvalPolicy) -> Mode:
+    """The reported mode in the normal modes (module docstring)."""
+    if mode is not Mode.DRIVER_ONLY or decision is None:
+        return mode
+    if decision.weight >= 1.0:
+        return Mode.TVAL_ACTIVE
+    if decision.weight > 0.0:
+        return Mode.TVAL_RAMP_UP if decision.rising else Mode.TVAL_RAMP_DOWN
+    inhibited = decision.req_energy and not (decision.req_stability and decision.req_availability)
+    if policy is TvalPolicy.REGULATED and inhibited:
+        return Mode.TVAL_INHIBITED
+    return Mode.DRIVER_ONLY
 
 
 def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[EcuOutputs, EcuState]:
-    """One ECU cycle: estimator, arbitration, status, estimates.
+    """One ECU cycle: estimator, TVAL controller, arbitration, status, estimates.
 
     Parameters
     ----------
@@ -294,7 +436,7 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
         Monitored messages, time and runtime health of this cycle.
     state
         State after the previous cycle (:meth:`EcuState.initial` at start-up; a state
-        without a filter runs the arbiter alone).
+        without a filter runs the arbiter alone, driver only).
     params
         Step parameters.
 
@@ -307,7 +449,13 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
     est = _run_estimator(inputs, state, params, sensors_ok)
-    torques, new_state = arbitrate(inputs.t_ns, target, sensors_ok, state, params)
+    decision, tval_state = _controller(inputs, est, state, params, sensors_ok, target)
+    torques, new_state = arbitrate(
+        inputs.t_ns, _blended(target, decision), sensors_ok, state, params
+    )
+    new_state = replace(
+        new_state, mode=_tval_mode(new_state.mode, decision, params.policy), tval=tval_state
+    )
     t = inputs.t_ns
     if est is not None:
         until = t + EVENT_FLAG_NS
@@ -319,15 +467,16 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
             ),
             retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
         )
-    estimate, safety = _published(est, sensors_ok)
+    estimate, safety, learning = _published(est, decision, sensors_ok)
     h = inputs.health
+    active = decision is not None and decision.weight > 0.0
     status = TvalStatus(
         mode=new_state.mode,
-        blend_weight=0.0,
-        req_energy=False,
-        req_stability=False,
-        req_availability=False,
-        req_active=False,
+        blend_weight=decision.weight if active and decision is not None else 0.0,
+        req_energy=decision is not None and decision.req_energy,
+        req_stability=decision is not None and decision.req_stability,
+        req_availability=decision is not None and decision.req_availability,
+        req_active=decision is not None and decision.req_active,
         fault_wheel_speeds=not inputs.wheel_speeds.valid,
         fault_gnss=not gnss_ok,
         fault_driver_demand=target is None,
@@ -354,5 +503,6 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
             h.step_time_us, h.overrun_count, None if est is None else est.ess, h.rx_fault_count
         ),
         diag_est=diag_est,
+        learning=learning,
     )
     return outputs, new_state

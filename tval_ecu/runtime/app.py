@@ -46,6 +46,7 @@ _TX: tuple[tuple[str, Callable[[EcuOutputs], dict[str, SignalValue]]], ...] = (
     ("TVAL_SAFETY", lambda o: frames.safety_signals(o.safety)),
     ("TVAL_DIAG", lambda o: frames.diag_signals(o.diag)),
     ("TVAL_DIAG_EST", lambda o: frames.diag_est_signals(o.diag_est)),
+    ("TVAL_LEARNING", lambda o: frames.learning_signals(o.learning)),
 )
 
 

@@ -17,7 +17,14 @@ Augmented state per particle (paper eq. abssystdyn):
    broken sensor) is left out and counted. Log-weights are accumulated with a max shift.
 4. **Resample-move** when :math:`N_{eff} < K_o N`: systematic resampling, then each copy
    is jittered with the Gaussian kernel :math:`h_{opt} L \varepsilon`,
-   :math:`L L^T = \Sigma` (weighted covariance before resampling), and the jittered
+   :math:`L L^T = \Sigma` (weighted covariance before resampling), around a centre
+   of the parameters shrunk towards their weighted mean :math:`\bar\Theta`,
+   :math:`\Theta^* = a \Theta^i + (1 - a) \bar\Theta + (h_{opt} L \varepsilon)_\Theta`
+   (the states are jittered without shrinkage: they move with the car and have their
+   own process noise), with
+   :math:`a = \sqrt{1 - h_{opt}^2}` (Liu and West 2001: the move then keeps the cloud's
+   mean and covariance, where the plain kernel would inflate the covariance by
+   :math:`1 + h_{opt}^2` at every resampling), and the jittered
    particle is accepted by a Metropolis-Hastings test whose target is this cycle's
    likelihood restricted to the prior box for the parameters (Musso et al.'s
    post-regularized filter with an MCMC step). A proposal outside the box has zero
@@ -117,6 +124,7 @@ class Estimate:
     mu_rear: float
     peak_mu: float
     peak_mu_std: float
+    fz_front_n: float
     fz_rear_n: float
     fmax_rear_mean_n: float
     fmax_rear_var_n2: float
@@ -167,10 +175,15 @@ class ParticleFilter:
         self.initialised = False
         self.counters = FilterCounters()
         self.bandwidth = kernel_bandwidth(n, N_DIMS)
+        self._shrink = math.sqrt(1.0 - self.bandwidth * self.bandwidth)
         self._floor_sd = 1e-3 * (_BOX[:, 1] - _BOX[:, 0])
         self._rain_state: str | None = None
         self._accel_m_s2 = 0.0
         self._gated_steps = 0
+
+    def weights(self) -> FloatArray:
+        """Normalised weights of the particles (a new array)."""
+        return normalized_weights(self.log_weights)
 
     # -- initialisation -----------------------------------------------------------------
 
@@ -316,13 +329,22 @@ class ParticleFilter:
         mu_f, mu_r, accel = pred.mu_front, pred.mu_rear, pred.accel_m_s2
         resampled = False
         if not reinit and ess < p.resample_threshold * n:
-            _, cov = weighted_mean_cov(x, weights)
+            mean_before, cov = weighted_mean_cov(x, weights)
             idx = systematic_resample(weights, self.rng)
             x[:] = x[:, idx]
             ll = ll[idx]
             mu_f, mu_r, accel = mu_f[idx], mu_r[idx], accel[idx]
             chol = regularization_factor(cov, self._floor_sd, self.bandwidth)
+            # Liu-West shrinkage: the kernel's centres move towards the mean by
+            # 1 - a, a = sqrt(1 - h^2), so the jitter keeps the cloud's variance
+            # instead of inflating it by 1 + h^2 per resampling (which, in directions
+            # the data do not inform, such as D while the tyres work in their linear
+            # region, would make the belief diffuse between road changes).
+            # Only the parameters are shrunk: the states move with the car and have their
+            # own process noise.
+            a = self._shrink
             proposal = x + chol @ self.rng.standard_normal((N_DIMS, n))
+            proposal[PARAM_ROWS] -= (1.0 - a) * (x[PARAM_ROWS] - mean_before[PARAM_ROWS, None])
             ll_prop = log_likelihood(proposal, items)
             inside = (
                 (proposal[PARAM_ROWS] >= _BOX[PARAM_ROWS, 0:1])
@@ -347,6 +369,7 @@ class ParticleFilter:
             mu_rear=float(mu_r @ weights),
             peak_mu=d_mean,
             peak_mu_std=math.sqrt(d_var),
+            fz_front_n=fz_f,
             fz_rear_n=fz_r,
             fmax_rear_mean_n=d_mean * fz_r,
             fmax_rear_var_n2=d_var * fz_r * fz_r,

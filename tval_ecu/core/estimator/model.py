@@ -93,8 +93,8 @@ class LongitudinalModel:
     def predict(
         self,
         particles: FloatArray,
-        torque_front_nm: float,
-        torque_rear_nm: float,
+        torque_front_nm: float | FloatArray,
+        torque_rear_nm: float | FloatArray,
         fz_front_n: float,
         fz_rear_n: float,
         dt_s: float,
@@ -102,6 +102,7 @@ class LongitudinalModel:
         """Advance the states of ``particles`` (7, N) in place by one step of ``dt_s``.
 
         Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read).
+        The torques are scalars or one value per particle (the DCEE's candidates).
         Returns the friction each particle used over the step and its body acceleration.
         """
         v, wf, wr = particles[0], particles[1], particles[2]

@@ -1,0 +1,267 @@
+"""The TVAL controller: DCEE action, regulation checks, input management, tuning file."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.controller.dcee import dcee_action
+from tval_ecu.core.controller.regulation import (
+    availability_ok,
+    blend,
+    cornering_stiffness_n_rad,
+    critical_speed_m_s,
+    energy_switch,
+    reduced_cornering_stiffness_n_rad,
+    request_counter,
+    stability_ok,
+    understeer_gradient,
+)
+from tval_ecu.core.controller.tuning import (
+    TuningError,
+    TvalTuning,
+    default_tuning_path,
+    load_tuning,
+    parse_tuning,
+)
+from tval_ecu.core.controller.tval import TvalPolicy, TvalState, delta_p_steps, tval_step
+from tval_ecu.core.estimator.model import LongitudinalModel
+from tval_ecu.tomlfile import read_toml
+from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
+
+VEHICLE = load_vehicle()
+MODEL = LongitudinalModel(VEHICLE)
+TUNING = TvalTuning()
+FZ_F, FZ_R = MODEL.wheel_loads_n(0.0)
+DT = 0.01
+LIMITS = (-VEHICLE.max_brake_torque_nm, VEHICLE.max_drive_torque_nm)
+MAX_STEP = VEHICLE.max_torque_rate_nm_s * DT
+
+
+def belief(d=0.5, n=400, speed=20.0, spread=0.0, seed=0):
+    """Free-rolling car at ``speed``, one tyre (B 10, C 1.5, E 0), D around ``d``."""
+    rng = np.random.default_rng(seed)
+    x = np.empty((7, n))
+    x[0] = speed
+    x[1] = x[2] = speed / VEHICLE.radius_m
+    x[3], x[4], x[6] = 10.0, 1.5, 0.0
+    x[5] = d + spread * rng.standard_normal(n)
+    return x, np.full(n, 1.0 / n)
+
+
+def settle(x, rear_nm, speed=20.0):
+    """The belief's wheels after 0.5 s at ``rear_nm`` (body speed held)."""
+    x = x.copy()
+    for _ in range(200):
+        MODEL.predict(x, 0.0, rear_nm, FZ_F, FZ_R, 0.0025)
+        x[0] = speed
+    return x
+
+
+def act(x, w, rear_prev, increments=TUNING.increments_nm):
+    return dcee_action(
+        x,
+        w,
+        MODEL,
+        rear_prev,
+        0.0,
+        FZ_F,
+        FZ_R,
+        0.066,
+        DT,
+        increments,
+        LIMITS,
+        MAX_STEP,
+        0.5,
+        1000,
+        TUNING.dcee_substeps,
+        TUNING.horizon_steps,
+    )
+
+
+def peak_torque(d):
+    return d * FZ_R * VEHICLE.radius_m
+
+
+def test_dcee_moves_the_rear_force_towards_the_peak_from_below_and_above():
+    x, w = belief(d=0.5)
+    up = act(x, w, rear_prev=0.0)
+    assert up.increment_nm == 100.0  # far below the peak: the largest step up
+    assert up.costs_n[list(TUNING.increments_nm).index(100.0)] == up.costs_n.min()
+    assert np.all(np.diff(np.sort(up.costs_n)) >= 0)
+    # With the wheel spinning past its peak under too much torque: back off.
+    over = peak_torque(0.5) + 300.0
+    down = act(settle(x, over), w, rear_prev=over)
+    assert down.increment_nm == -100.0
+    # Settled just below the peak: a small step, and the predicted force is within a
+    # few per cent of D Fz_r.
+    below = 0.97 * peak_torque(0.5)
+    near = act(settle(x, below), w, rear_prev=below)
+    assert 0.0 < near.increment_nm <= 100.0
+    assert near.rear_force_n == pytest.approx(0.5 * FZ_R, rel=0.05)
+
+
+def test_dcee_tie_keeps_the_torque_and_limits_hold():
+    x, w = belief(d=0.5)
+    # Every candidate the same after clipping at the drive limit: the first (0) wins.
+    at_limit = act(x, w, rear_prev=VEHICLE.max_drive_torque_nm)
+    assert at_limit.rear_torque_nm <= VEHICLE.max_drive_torque_nm
+    assert at_limit.increment_nm <= 0.0
+    # A grippy road (peak torque 1.9 kN m) asks for more than the motor has.
+    xg, wg = belief(d=1.55)
+    prev = VEHICLE.max_drive_torque_nm - 30.0
+    big = act(settle(xg, prev), wg, rear_prev=prev, increments=(0.0, 100.0))
+    assert big.rear_torque_nm == VEHICLE.max_drive_torque_nm  # clipped to the motor
+    rate = act(x, w, rear_prev=0.0, increments=(0.0, 1000.0))
+    assert rate.rear_torque_nm == MAX_STEP  # and to its rate
+
+
+def test_predicted_variance_falls_only_where_the_action_separates_the_particles():
+    x, w = belief(d=0.5, spread=0.05)
+    linear = act(x, w, rear_prev=0.0)  # 100 N m: linear region for every particle
+    assert linear.s2_pred_n2 == pytest.approx(linear.s2_now_n2, rel=0.02)
+    at_peak = act(settle(x, peak_torque(0.5)), w, rear_prev=peak_torque(0.5))
+    assert at_peak.s2_pred_n2 < 0.5 * at_peak.s2_now_n2
+    assert at_peak.s2_now_n2 == pytest.approx(np.var(x[5]) * FZ_R**2, rel=1e-9)
+
+
+def test_energy_switch_exact_points():
+    k1, k2 = 1.02, 1.5
+    assert energy_switch(False, 1.5 + 1e-9, 1.0, k1, k2)
+    assert not energy_switch(False, 1.5, 1.0, k1, k2)  # strictly above k_s2
+    assert energy_switch(True, 1.02, 1.0, k1, k2)  # k_s1 itself keeps it on
+    assert not energy_switch(True, 1.02 - 1e-9, 1.0, k1, k2)
+    for on in (False, True):
+        assert energy_switch(on, 1.2, 1.0, k1, k2) is on  # in between: hold
+    assert energy_switch(False, 1.0, 0.0, k1, k2)  # the action would settle it
+    assert not energy_switch(True, 0.0, 0.0, k1, k2)
+    assert not energy_switch(True, math.nan, 1.0, k1, k2)
+
+
+def test_request_counter_ramps_in_delta_p_and_clamps():
+    n = delta_p_steps(TUNING, 10_000_000)
+    assert n == 100  # 1 s at 100 Hz
+    count, weights = 0, []
+    for _ in range(n + 20):
+        count = request_counter(count, True, n)
+        weights.append(count / n)
+    assert weights[n - 2] < 1.0 and weights[n - 1] == 1.0 and weights[-1] == 1.0
+    for _ in range(n + 20):
+        count = request_counter(count, False, n)
+    assert count == 0
+    # A request that chatters every cycle moves w1 by at most one step of 1/Delta_P.
+    count, seen = 50, set()
+    for k in range(1000):
+        count = request_counter(count, k % 2 == 0, n)
+        seen.add(count)
+    assert seen <= {50, 51}
+
+
+def test_cornering_stiffness_and_critical_speed_by_hand():
+    c = cornering_stiffness_n_rad(16.0, 1.5, 4000.0, 4000.0)
+    assert c == pytest.approx(16.0 * 1.5 * 4000.0 * math.sin(2.0 * math.atan(1.0 / 1.5)))
+    assert reduced_cornering_stiffness_n_rad(c, 0.7, 4000.0, 0.0, 4.0) == pytest.approx(c)
+    assert reduced_cornering_stiffness_n_rad(c, 0.7, 4000.0, 2800.0, 4.0) == 0.0
+    half = reduced_cornering_stiffness_n_rad(c, 0.7, 4000.0, -1400.0, 2.0)
+    phi = math.sqrt(1.0 - 0.25)
+    assert half == pytest.approx(phi * (c - 1400.0) + 0.5 * (2800.0 - 1400.0))
+    k_us = understeer_gradient(9000.0, 7500.0, 2 * 90_000.0, 2 * 60_000.0)
+    assert k_us == pytest.approx(9000.0 / 180_000.0 - 7500.0 / 120_000.0)  # -0.0125
+    v_crit = critical_speed_m_s(k_us, 2.835)
+    assert v_crit == pytest.approx(math.sqrt(GRAVITY_M_S2 * 2.835 / 0.0125))  # 47.2 m/s
+    assert stability_ok(v_crit - 0.01, k_us, v_crit)
+    assert not stability_ok(v_crit, k_us, v_crit)
+    assert critical_speed_m_s(0.01, 2.835) == math.inf and stability_ok(80.0, 0.01, math.inf)
+    assert understeer_gradient(1.0, 1.0, 1.0, 0.0) == -math.inf
+
+
+def test_availability_on_both_sides_of_its_edge():
+    # Driver brakes with 1,000 N per side; the rear explores +3,000 N: the front must
+    # brake 4,000 N.
+    assert availability_ok(-1000.0, 3000.0, 4000.0)
+    assert not availability_ok(-1000.0, 3000.0, 4000.0 - 1e-6)
+    assert availability_ok(5000.0, 3000.0, 2000.0)
+    assert not availability_ok(5000.0, 3000.0, 1999.0)
+
+
+def test_blend():
+    assert blend(0.0, 500.0, 100.0) == 100.0
+    assert blend(1.0, 500.0, 100.0) == 500.0
+    assert blend(0.25, 500.0, 100.0) == 200.0
+
+
+def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak=0.5):
+    drv = tuple(float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+    return tval_step(
+        x,
+        w,
+        peak,
+        MODEL,
+        FZ_F,
+        FZ_R,
+        a_ref,
+        drv,
+        math.nan,
+        0.0,
+        math.nan,
+        allowed,
+        state,
+        TUNING,
+        policy,
+        10_000_000,
+        0.5,
+    )
+
+
+def test_tval_step_reactive_front_keeps_the_total_force_and_respects_limits():
+    x, w = belief(d=0.9, spread=0.02)
+    state = TvalState()
+    for _ in range(30):
+        decision, state = step(x, w, state, a_ref=0.3, peak=0.9)
+    f_ref = 0.5 * VEHICLE.mass_kg * 0.3 - VEHICLE.rolling_resistance_coeff * (FZ_F + FZ_R)
+    assert decision.force_ref_n == pytest.approx(f_ref)
+    assert decision.force_front_n + decision.force_rear_n == pytest.approx(f_ref)
+    assert decision.force_rear_n > 0.5 * 0.9 * FZ_R  # exploring towards the peak
+    for torque in decision.torques_nm:
+        assert LIMITS[0] <= torque <= LIMITS[1]
+
+
+def test_tval_step_not_allowed_clears_the_counter_and_policies_force_the_request():
+    x, w = belief(d=0.5, spread=0.1)
+    state = TvalState(count=70, energy_on=True)
+    decision, new = step(x, w, state, allowed=False)
+    assert new.count == 0 and decision.weight == 0.0 and not decision.req_active
+    on, _ = step(x, w, TvalState(), policy=TvalPolicy.ALWAYS_ON)
+    assert on.req_active and on.weight == 0.01
+    off, _ = step(x, w, TvalState(count=5), policy=TvalPolicy.PASSIVE)
+    assert not off.req_active and off.weight == 0.04
+
+
+def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path):
+    assert load_tuning() == TvalTuning()
+    data = read_toml(default_tuning_path(), TuningError, "tuning")
+    bad_cases = [
+        (("energy", "k_s1"), 2.0, "k_s1"),
+        (("stability", "n"), 9.0, "[stability].n"),
+        (("blend", "delta_p_s"), 0.0, "[blend].delta_p_s"),
+        (("dcee", "increments_nm"), [1.0, 10.0], "must contain 0"),
+        (("dcee", "particles"), 1.5, "[dcee].particles"),
+        (("limits", "max_force_error_n"), "x", "[limits].max_force_error_n"),
+    ]
+    for (table, key), value, message in bad_cases:
+        broken = {t: dict(v) for t, v in data.items()}
+        broken[table][key] = value
+        with pytest.raises(TuningError, match=message.replace("[", r"\[").replace("]", r"\]")):
+            parse_tuning(broken, "file.toml")
+    missing = {t: dict(v) for t, v in data.items()}
+    del missing["stability"]["c1"]
+    with pytest.raises(TuningError, match=r"\[stability\].c1 is missing"):
+        parse_tuning(missing)
+    extra = {**data, "extra": {}}
+    with pytest.raises(TuningError, match="unknown table 'extra'"):
+        parse_tuning(extra)
+    with pytest.raises(TuningError, match="not found"):
+        load_tuning(tmp_path / "none.toml")
+    assert dataclasses.replace(TUNING, k_s2=3.0).k_s2 == 3.0

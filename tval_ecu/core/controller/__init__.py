@@ -1,0 +1,1 @@
+"""The TVAL controller: DCEE action, reactive front wheel, regulation and blending."""

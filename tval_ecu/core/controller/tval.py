@@ -1,0 +1,352 @@
+r"""One cycle of the TVAL controller: DCEE rear wheel, reactive front wheel, regulation.
+
+Called by the ECU step after the estimator's update, every cycle in which the estimate
+is valid (also while TVAL is not blended in: the energy and stability checks need the
+action TVAL would take). Per side of the car (both sides alike, all N m and N per wheel):
+
+1. **DCEE wheel** (rear): :func:`~.dcee.dcee_action` moves :math:`u_{k,d}` by one
+   increment towards the predicted maximum force.
+2. **Reactive wheel** (front): the driver's force demand per side is the tyre force the
+   driver's own torques would produce,
+   :math:`F_{ref} = m a_{ref} / 2 - f_{rr} (F_{z,f} + F_{z,r})` (the paper's
+   :math:`m a_{ref}/2`, less the rolling-resistance moment the wheel torques also
+   carry), so that blending TVAL in leaves the car's acceleration unchanged. The rear
+   force expected from :math:`u_{k,d}` is its torque balance capped by each particle's
+   peak, :math:`\hat F_r = \sum_i W^i \min\big((u_{k,d} - f_{rr} R F_{z,r} - I_w a_{ref}/R)/R,
+   \ D^i F_{z,r}\big)` (the force the wheel settles at, not the one-cycle prediction
+   from the wheel's present slip: while w1 < 1 the rear wheel is still below the TVAL
+   torque, and the one-cycle force would leave the front short of braking). The front
+   force is :math:`F_f = F_{ref} - \hat F_r`, with :math:`\hat F_r` in the applied
+   torques also bounded by the estimated present rear force plus this cycle's torque
+   change (feedback: a rear wheel that spins because the belief's D is still too high
+   gives less than the belief says), and its torque the wheel's
+   quasi-static balance :math:`u_{k,a} = R F_f + f_{rr} R F_{z,f} + I_w a_{ref} / R`. A
+   torque-controlled wheel settles at the slip where the tyre gives that force on the
+   stable side of its curve if and only if :math:`|F_f|` is below the tyre's peak
+   :math:`\hat D F_{z,f}`: the availability check (:mod:`.regulation`) requires it.
+   Spin limit: if the measured rear slip exceeds ``max_rear_slip`` (beyond the peak of
+   every road), the DCEE torque is cut at once to 90 % of the torque that the lesser of
+   the estimated present rear force and the estimated peak force balances (a
+   traction-control reflex; the DCEE's 100 N m steps take several cycles, in which a
+   wheel at low speed spins up to a slip of 1 and more).
+3. **Regulation**: energy switch on :math:`S^2_k / S^2_{k+1|k}`, whose reset point is
+   tested only after ``release_s`` at :math:`w_1 = 1` (the predicted variance assumes
+   the TVAL action applied; while it is still being blended in, the wheel has not been
+   where the prediction puts it, and a converged-looking belief learnt at part torque
+   would end the cycle before the rear tyre ever worked at its peak; the paper's cycle
+   has 0.5 s at full weight between its ramps); stability from the
+   cornering stiffnesses at the TVAL forces, with the estimated peak friction
+   :math:`\hat D` as the tyre's :math:`\mu`; availability, plus the requirement that the
+   action's total force after the motor limits stays within ``max_force_error_n`` of
+   the driver's demand.
+4. **Input management**: request counter and weight :math:`w_1`. Eq. linmapweight
+   blends the DCEE (rear) wheel, :math:`u_{veh,r} = w_1 u_{k,d} + (1 - w_1) u_{driver,r}`,
+   and the reactive (front) wheel is solved as above for that blended rear torque. At
+   :math:`w_1 = 0` this gives the driver's torques exactly; in between it keeps the total
+   force the driver's, which blending the front torque linearly would not (the rear
+   force saturates at the peak, its torque does not).
+
+The policy selects the baselines a user compares with: ``regulated`` (TVAL), ``always_on``
+(torque vectoring with the request forced on, no regulation) and ``passive`` (the
+request forced off: driver-only with the estimator running).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from tval_ecu.core.controller.dcee import DceeResult, dcee_action
+from tval_ecu.core.controller.regulation import (
+    availability_ok,
+    blend,
+    cornering_stiffness_n_rad,
+    critical_speed_m_s,
+    energy_switch,
+    reduced_cornering_stiffness_n_rad,
+    request_counter,
+    stability_ok,
+    understeer_gradient,
+)
+from tval_ecu.core.controller.tuning import TvalTuning
+from tval_ecu.core.estimator.model import LongitudinalModel
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S
+from tval_ecu.vehicle import VehicleParams
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class TvalPolicy(enum.Enum):
+    """Which controller the ECU runs (ECU configuration ``[tval].policy``)."""
+
+    REGULATED = "regulated"
+    ALWAYS_ON = "always_on"
+    PASSIVE = "passive"
+
+
+#: The spin limit cuts the DCEE torque to this fraction of the force the rear tyre can
+#: give (the lesser of its estimated present force and the estimated peak).
+SPIN_CUT = 0.9
+
+#: The policies' names (``--tval-policy``, ``[tval].policy``).
+POLICY_NAMES = tuple(p.value for p in TvalPolicy)
+
+
+@dataclass(frozen=True, slots=True)
+class TvalState:
+    """Controller state between cycles."""
+
+    rear_nm: float = 0.0
+    """u_{k-1,d}: the DCEE wheel torque chosen last cycle (per rear wheel)."""
+    front_nm: float = 0.0
+    """u_{k-1,a}: the reactive wheel torque of last cycle (per front wheel)."""
+    count: int = 0
+    """f_k, the request counter, in [0, Delta_P]."""
+    energy_on: bool = False
+    """State of the energy hysteresis switch (tau_p)."""
+    dwell_count: int = 0
+    """Cycles at w1 = 1 since the energy switch turned on."""
+
+
+@dataclass(frozen=True, slots=True)
+class TvalDecision:
+    """What the controller decided this cycle."""
+
+    torques_nm: tuple[float, float, float, float]
+    """U_tv: the TVAL wheel torques (FL FR RL RR), within the motor's torque limits."""
+    vehicle_nm: tuple[float, float, float, float]
+    """U_veh: the torques to apply (blended rear, reactive front; the driver's at w1 = 0)."""
+    weight: float
+    """w_1 after this cycle's counter update."""
+    req_energy: bool
+    req_stability: bool
+    req_availability: bool
+    req_active: bool
+    rising: bool
+    """Whether the counter went up this cycle (ramping towards TVAL)."""
+    k_us: float
+    v_crit_m_s: float
+    force_front_n: float
+    force_rear_n: float
+    force_ref_n: float
+    dcee: DceeResult
+
+
+def delta_p_steps(tuning: TvalTuning, period_ns: int) -> int:
+    """Delta_P in cycles (at least one)."""
+    return max(1, round(tuning.delta_p_s * 1e9 / period_ns))
+
+
+def release_steps(tuning: TvalTuning, period_ns: int) -> int:
+    """The minimum dwell at w1 = 1 before the energy switch may release, in cycles."""
+    return max(1, round(tuning.release_s * 1e9 / period_ns))
+
+
+def dcee_horizon_s(tuning: TvalTuning, speed_m_s: float, period_s: float) -> float:
+    r"""Horizon of the DCEE cost: :math:`\mathrm{clip}(c\,|v|,\ \Delta t,\ H_{max})`."""
+    if not math.isfinite(speed_m_s):
+        return period_s
+    return min(max(tuning.horizon_s_per_m_s * abs(speed_m_s), period_s), tuning.horizon_max_s)
+
+
+def tval_step(
+    particles: FloatArray,
+    weights: FloatArray,
+    peak_mu: float,
+    model: LongitudinalModel,
+    fz_front_n: float,
+    fz_rear_n: float,
+    accel_request_m_s2: float,
+    driver_nm: tuple[float, float, float, float],
+    rear_force_now_n: float,
+    rear_applied_nm: float,
+    rear_slip: float,
+    allowed: bool,
+    state: TvalState,
+    tuning: TvalTuning,
+    policy: TvalPolicy,
+    period_ns: int,
+    wheel_variance_rad2_s2: float,
+) -> tuple[TvalDecision, TvalState]:
+    """One controller cycle (module docstring).
+
+    Parameters
+    ----------
+    particles, weights
+        The estimator's belief after this cycle's update.
+    peak_mu
+        Estimated peak friction D (weighted mean).
+    model
+        The estimator's model (vehicle data and prediction).
+    fz_front_n, fz_rear_n
+        Normal load per wheel (N).
+    accel_request_m_s2
+        The driver's acceleration request a_ref.
+    driver_nm
+        U_driver: the driver's wheel torques for that request (FL FR RL RR).
+    rear_force_now_n, rear_applied_nm
+        The estimated rear tyre force per wheel over the last cycle (mu_rear Fz_r) and
+        the rear torque applied over it: the reactive wheel's feedback.
+    rear_slip
+        Measured rear slip ratio this cycle (NaN: not measured; the belief's is used).
+    allowed
+        Whether TVAL may act at all (valid inputs, valid estimate, no fallback); when
+        False the counter is cleared and the request is off.
+    state, tuning, policy
+        Controller state, tuning and policy.
+    period_ns
+        ECU cycle (ns).
+    wheel_variance_rad2_s2
+        Wheel-speed noise variance (the estimator's).
+    """
+    v: VehicleParams = model.vehicle
+    dt_s = period_ns * 1e-9
+    limits = (-v.max_brake_torque_nm, v.max_drive_torque_nm)
+    max_step = v.max_torque_rate_nm_s * dt_s
+    dcee = dcee_action(
+        particles,
+        weights,
+        model,
+        _clip(state.rear_nm, *limits),
+        state.front_nm,
+        fz_front_n,
+        fz_rear_n,
+        dcee_horizon_s(tuning, float(weights @ particles[0]), dt_s),
+        dt_s,
+        tuning.increments_nm,
+        limits,
+        max_step,
+        wheel_variance_rad2_s2,
+        tuning.dcee_particles,
+        tuning.dcee_substeps,
+        tuning.horizon_steps,
+    )
+    r = v.radius_m
+    f_rr = v.rolling_resistance_coeff
+    force_ref = 0.5 * v.mass_kg * accel_request_m_s2 - f_rr * (fz_front_n + fz_rear_n)
+    inertia_nm = v.inertia_kg_m2 * accel_request_m_s2 / r
+    rear = dcee.rear_torque_nm
+    peak_force_n = particles[5] * fz_rear_n
+    # Spin limit: a rear wheel beyond max_rear_slip (past every road's peak) is brought
+    # back at once below the torque its force can balance, instead of at the DCEE's
+    # 100 N m per cycle (at low speed a wheel spins up to a slip of 1 within a few
+    # cycles). The slip is the measured one where the wheel speeds are fresh.
+    if not math.isfinite(rear_slip):
+        speed = float(weights @ particles[0])
+        rear_slip = (float(weights @ particles[2]) * r - speed) / max(
+            abs(speed), SLIP_SPEED_FLOOR_M_S
+        )
+    if abs(rear_slip) > tuning.max_rear_slip:
+        grip_n = SPIN_CUT * min(abs(rear_force_now_n), max(peak_mu, 0.0) * fz_rear_n)
+        if not math.isfinite(grip_n):
+            grip_n = 0.0
+        if rear_slip > 0.0:
+            rear = min(rear, r * grip_n + f_rr * r * fz_rear_n + inertia_nm)
+        else:
+            rear = max(rear, -r * grip_n + f_rr * r * fz_rear_n + inertia_nm)
+
+    def reactive(rear_nm: float, feedback: bool = False) -> tuple[float, float, float]:
+        # Expected rear force at rear_nm (torque balance capped by each particle's peak,
+        # past which the wheel spins up instead), the front force that completes the
+        # driver's demand, and the front torque that gives it. With feedback, the rear
+        # force is also bounded by the estimated present one plus this cycle's torque
+        # change: a rear wheel that spins (a belief whose D is still too high) gives
+        # less than the belief says, and the front must not brake against the rest.
+        balance_n = (rear_nm - f_rr * r * fz_rear_n - inertia_nm) / r
+        f_rear = float(weights @ np.clip(balance_n, -peak_force_n, peak_force_n))
+        if feedback and math.isfinite(rear_force_now_n):
+            change_n = (rear_nm - rear_applied_nm) / r
+            if rear_nm >= 0.0:
+                f_rear = min(f_rear, rear_force_now_n + max(change_n, 0.0))
+            else:
+                f_rear = max(f_rear, rear_force_now_n + min(change_n, 0.0))
+        f_front = force_ref - f_rear
+        return f_rear, f_front, r * f_front + f_rr * r * fz_front_n + inertia_nm
+
+    force_rear, force_front, front_wanted = reactive(rear)
+    front = _clip(front_wanted, *limits)
+    # Total force the action gives per side once the front torque is within the limits.
+    force_error = abs((front - front_wanted) / r)
+
+    d_hat = max(peak_mu, 0.0)
+    fmax_front, fmax_rear = d_hat * fz_front_n, d_hat * fz_rear_n
+    available = (
+        availability_ok(force_ref, fmax_rear, fmax_front)
+        and abs(force_front) <= fmax_front
+        and force_error <= tuning.max_force_error_n
+    )
+
+    c0_f = cornering_stiffness_n_rad(tuning.c1_per_rad, tuning.c2, tuning.fz0_n, fz_front_n)
+    c0_r = cornering_stiffness_n_rad(tuning.c1_per_rad, tuning.c2, tuning.fz0_n, fz_rear_n)
+    # Stability at the predicted forces F_{k+1|k} (eq. vcrit): the rear force the belief
+    # predicts one cycle ahead under the chosen action, the front force that reacts.
+    force_rear_pred = dcee.rear_force_n
+    c_f = 2.0 * reduced_cornering_stiffness_n_rad(
+        c0_f, d_hat, fz_front_n, force_ref - force_rear_pred, tuning.pacejka_n
+    )
+    c_r = 2.0 * reduced_cornering_stiffness_n_rad(
+        c0_r, d_hat, fz_rear_n, force_rear_pred, tuning.pacejka_n
+    )
+    load_f, load_r = v.static_axle_loads_n
+    k_us = understeer_gradient(load_f, load_r, c_f, c_r)
+    v_crit = critical_speed_m_s(k_us, v.wheelbase_m)
+    stable = stability_ok(dcee.speed_m_s, k_us, v_crit)
+
+    energy = energy_switch(
+        state.energy_on, dcee.s2_now_n2, dcee.s2_pred_n2, tuning.k_s1, tuning.k_s2
+    )
+    n_steps = delta_p_steps(tuning, period_ns)
+    # Cycles spent at w1 = 1 since the switch turned on.
+    dwell = state.dwell_count + 1 if state.energy_on and state.count >= n_steps else 0
+    if state.energy_on and not energy and stable and available:
+        # The predicted variance assumes U_tv applied; until w1 = 1 it has not been,
+        # so the reset point is tested only after release_s at w1 = 1 (or when the
+        # other checks stop the ramp anyway).
+        energy = dwell < release_steps(tuning, period_ns)
+    if policy is TvalPolicy.REGULATED:
+        request = energy and stable and available
+    else:
+        request = policy is TvalPolicy.ALWAYS_ON
+    count = request_counter(state.count, request and allowed, n_steps) if allowed else 0
+    weight = count / n_steps
+    # Blending (eq. linmapweight) on the DCEE wheel; the reactive wheel answers the
+    # blended rear torque, so the total force stays the driver's at every w1 (blending
+    # the front torque too would not: the rear force is not linear in its torque near
+    # the peak). At w1 = 0 this is the driver's torques exactly.
+    rear_veh = blend(weight, rear, driver_nm[2])
+    front_veh = (
+        _clip(reactive(rear_veh, feedback=True)[2], *limits) if weight > 0.0 else driver_nm[0]
+    )
+    decision = TvalDecision(
+        torques_nm=(front, front, rear, rear),
+        vehicle_nm=(front_veh, front_veh, rear_veh, rear_veh),
+        weight=weight,
+        req_energy=energy,
+        req_stability=stable,
+        req_availability=available,
+        req_active=request and allowed,
+        rising=count > state.count,
+        k_us=k_us,
+        v_crit_m_s=v_crit,
+        force_front_n=force_front,
+        force_rear_n=force_rear,
+        force_ref_n=force_ref,
+        dcee=dcee,
+    )
+    return decision, TvalState(
+        rear_nm=rear,
+        front_nm=front,
+        count=count,
+        energy_on=energy,
+        dwell_count=dwell if energy else 0,
+    )
+
+
+def _clip(x: float, lo: float, hi: float) -> float:
+    if not math.isfinite(x):
+        return 0.0
+    return min(max(x, lo), hi)
