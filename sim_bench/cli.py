@@ -335,6 +335,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                 f"bus: {bus['frames_logged']} frames logged to {bus['log']}; ECU cycles "
                 f"{bus.get('ecu_cycles', 'n/a')}, MCU fallback {bus['mcu_fallback_s']:.2f} s"
             )
+        tval = s.get("tval")
+        if tval is not None:
+            errors = ", ".join(
+                f"{name} {err:.1f} %"
+                for name, err in tval["d_error_end_abs_max_pct_by_surface"].items()
+            )
+            print(
+                f"TVAL ({s['tval_policy']}): {tval['cycles_reaching_full_weight']} learning "
+                f"cycles, {tval['active_time_s']:.1f} s active; largest D error at a cycle's "
+                f"end: {errors or 'none'}"
+            )
+        for name, row in s.get("comparison", {}).items():
+            ratio = row.get("power_ratio_vs_passive")
+            print(
+                f"  {name:>9}: mean power {row['mean_power_kw']:.2f} kW "
+                f"({row['mean_power_regen_kw']:.2f} kW with regeneration)"
+                + ("" if ratio is None else f", {ratio:.2f} x passive")
+            )
         print(f"wrote {len(files)} files to {args.out}")
     return 0
 

@@ -243,7 +243,7 @@ def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path
     assert load_tuning() == TvalTuning()
     data = read_toml(default_tuning_path(), TuningError, "tuning")
     bad_cases = [
-        (("energy", "k_s1"), 2.0, "k_s1"),
+        (("energy", "k_s1"), 6.0, "k_s1"),
         (("stability", "n"), 9.0, "[stability].n"),
         (("blend", "delta_p_s"), 0.0, "[blend].delta_p_s"),
         (("dcee", "increments_nm"), [1.0, 10.0], "must contain 0"),
@@ -264,4 +264,16 @@ def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path
         parse_tuning(extra)
     with pytest.raises(TuningError, match="not found"):
         load_tuning(tmp_path / "none.toml")
-    assert dataclasses.replace(TUNING, k_s2=3.0).k_s2 == 3.0
+    assert dataclasses.replace(TUNING, k_s2=6.0).k_s2 == 6.0
+
+
+def test_tval_is_unavailable_when_the_front_cannot_balance_the_rear_within_its_limits():
+    # Dry road, the driver brakes hard: the front would have to brake the driver's
+    # demand plus the rear's exploration force, beyond its peak and its motor: no TVAL.
+    x, w = belief(d=1.1, spread=0.01)
+    state = TvalState(rear_nm=peak_torque(1.1))
+    decision, _ = step(x, w, state, a_ref=-4.0, peak=1.1)
+    assert not decision.req_availability and not decision.req_active
+    # Cruising, the same road: available.
+    decision, _ = step(x, w, state, a_ref=0.0, peak=1.1)
+    assert decision.req_availability

@@ -22,8 +22,7 @@ aebopt exactly.
 
 The predicted observations enter the **predicted variance** :math:`S^2_{k+1|k}` of the
 maximum rear force :math:`D F_{z,r}` used by the energy switch: the wheel speeds the
-chosen action predicts one cycle ahead (the next measurement), observed at their
-expected value :math:`\hat y` (eq. exp)
+chosen action predicts at the horizon, observed at their expected value :math:`\hat y` (eq. exp)
 with the wheel-speed noise, reweight the particles,
 :math:`W'^i \propto W^i \exp(-\lVert y^i - \hat y \rVert^2 / 2r)`, and
 :math:`S^2_{k+1|k} = \mathrm{Var}_{W'}(D) F_{z,r}^2`; :math:`S^2_k = \mathrm{Var}_W(D)
@@ -136,8 +135,8 @@ def dcee_action(
     horizon_s
         Prediction horizon of the cost (s).
     period_s
-        ECU cycle (s): the predicted observation for S^2_{k+1|k} is taken one cycle
-        ahead (the next measurement), not at the horizon.
+        ECU cycle (s), predicted in ``substeps`` fine steps; the rest of the horizon
+        in ``horizon_steps`` long ones.
     increments_nm
         The action set T; the first of several equal-cost candidates wins, so the set
         is ordered by preference (0 first).
@@ -161,17 +160,16 @@ def dcee_action(
     k = cands.size
     x = np.tile(sub, (1, k))
     rear = np.repeat(cands, m)
-    # The first cycle in fine sub-steps (the next measurement is taken there), the rest
-    # of the horizon in a few long, linearly implicit steps (stable, and exact at the
-    # wheel's equilibrium).
+    # The first cycle in fine sub-steps, the rest of the horizon in a few long, linearly
+    # implicit steps (stable, and exact at the wheel's equilibrium).
     h = period_s / substeps
     for _ in range(substeps):
         model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, h)
-    observed = x[1:3].copy()
     rest = horizon_s - period_s
     if rest > 0.0 and horizon_steps > 0:
         for _ in range(horizon_steps):
             model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, rest / horizon_steps)
+    observed = x[1:3]
     B, C, D, E = x[3], x[4], x[5], x[6]
     kappa_r = slip_ratio(x[2], x[0], model.radius_m)
     force = mu(kappa_r, B, C, D, E) * fz_rear_n

@@ -32,8 +32,8 @@ class TvalTuning:
     horizon_s_per_m_s: float = 0.0033
     horizon_max_s: float = 0.1
     horizon_steps: int = 3
-    k_s1: float = 1.02
-    k_s2: float = 1.5
+    k_s1: float = 1.25
+    k_s2: float = 5.0
     release_s: float = 0.5
     delta_p_s: float = 1.0
     pacejka_n: float = 6.0

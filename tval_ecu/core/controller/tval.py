@@ -30,7 +30,8 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    traction-control reflex; the DCEE's 100 N m steps take several cycles, in which a
    wheel at low speed spins up to a slip of 1 and more).
 3. **Regulation**: energy switch on :math:`S^2_k / S^2_{k+1|k}`, whose reset point is
-   tested only after ``release_s`` at :math:`w_1 = 1` (the predicted variance assumes
+   tested only after ``release_s`` at :math:`w_1 = 1`, or at :math:`w_1 = 0` (the
+   predicted variance assumes
    the TVAL action applied; while it is still being blended in, the wheel has not been
    where the prediction puts it, and a converged-looking belief learnt at part torque
    would end the cycle before the rear tyre ever worked at its peak; the paper's cycle
@@ -301,11 +302,11 @@ def tval_step(
     )
     n_steps = delta_p_steps(tuning, period_ns)
     # Cycles spent at w1 = 1 since the switch turned on.
-    dwell = state.dwell_count + 1 if state.energy_on and state.count >= n_steps else 0
-    if state.energy_on and not energy and stable and available:
-        # The predicted variance assumes U_tv applied; until w1 = 1 it has not been,
-        # so the reset point is tested only after release_s at w1 = 1 (or when the
-        # other checks stop the ramp anyway).
+    dwell = state.dwell_count + (state.count >= n_steps) if state.energy_on else 0
+    if state.energy_on and not energy and state.count > 0:
+        # The predicted variance assumes U_tv applied; while it is being blended in it
+        # has not been, so the reset point is tested only after release_s at w1 = 1, or
+        # once w1 is back at 0 (the other checks stopped the ramp).
         energy = dwell < release_steps(tuning, period_ns)
     if policy is TvalPolicy.REGULATED:
         request = energy and stable and available

@@ -1,0 +1,68 @@
+"""The ECU configuration file: defaults, keys, errors that name them, the side-file record."""
+
+import pytest
+
+from tval_ecu.config import (
+    EcuConfigError,
+    config_from_dict,
+    config_to_dict,
+    default_config,
+    load_config,
+    with_policy,
+)
+from tval_ecu.core.controller.tuning import TvalTuning, default_tuning_path
+from tval_ecu.core.controller.tval import TvalPolicy
+
+
+def write(tmp_path, text, name="ecu.toml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def test_defaults_and_a_full_file(tmp_path):
+    base = default_config()
+    assert base.step.policy is TvalPolicy.REGULATED and base.step.tuning == TvalTuning()
+    tuning = default_tuning_path().read_text().replace("k_s2 = 5.0", "k_s2 = 2.5")
+    write(tmp_path, tuning, "my_tuning.toml")
+    path = write(
+        tmp_path,
+        'tuning = "my_tuning.toml"\n[tval]\npolicy = "passive"\n[cycle]\nperiod_ms = 20\n'
+        "[estimator]\nparticles = 500\nseed = 3\n",
+    )
+    config = load_config(path)
+    assert config.step.tuning.k_s2 == 2.5 and config.step.policy is TvalPolicy.PASSIVE
+    assert config.period_ns == 20_000_000
+    assert config.step.estimator.n_particles == 500 and config.step.estimator_seed == 3
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[tval]\npolicy = "sometimes"\n', r"\[tval\].policy = 'sometimes' must be one of"),
+        ("[tval]\nmode = 1\n", r"unknown key \[tval\].mode"),
+        ('tuning = "missing.toml"\n', "tuning: tuning file .*missing.toml' not found"),
+        ("[cycle]\nperiod_ms = 0\n", r"\[cycle\].period_ms = 0 must be >= 1"),
+        ("[estimator]\nparticles = 5\n", "n_particles = 5 must be >= 10"),
+        ("extra = 1\n", "unknown entry 'extra'"),
+    ],
+)
+def test_bad_values_name_their_key(tmp_path, text, message):
+    with pytest.raises(EcuConfigError, match=message):
+        load_config(write(tmp_path, text))
+
+
+def test_a_bad_tuning_value_names_the_tuning_key(tmp_path):
+    write(tmp_path, "[energy]\nk_s1 = 1.0\n", "t.toml")
+    with pytest.raises(EcuConfigError, match=r"tuning: .*t.toml: table \[blend\] is missing"):
+        load_config(write(tmp_path, 'tuning = "t.toml"\n'))
+
+
+def test_side_file_record_round_trips_tuning_and_policy():
+    config = with_policy(default_config(), TvalPolicy.ALWAYS_ON)
+    back = config_from_dict(config_to_dict(config), "record")
+    assert back.step == config.step
+    record = config_to_dict(config)
+    del record["tuning"]
+    with pytest.raises(EcuConfigError, match="not an ECU configuration record"):
+        config_from_dict(record, "record")
