@@ -6,8 +6,8 @@ import pytest
 from tval_ecu.can import frames
 from tval_ecu.can.dbc import load_database
 from tval_ecu.config import default_config, with_particles
+from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.step import NORMAL_MODES
-from tval_ecu.core.messages import DriverDemand, GnssSpeed, Mode, RainLight, WheelSpeeds
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import SimulatedClock

@@ -193,7 +193,8 @@ def test_blend():
 
 
 def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak=0.5):
-    drv = tuple(float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+    fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+    drv = (fl, fr, rl, rr)
     return tval_step(
         x,
         w,

@@ -68,9 +68,7 @@ def test_tval_keeps_the_drivers_acceleration_and_the_motor_limits(tval_run):
     w = np.nan_to_num(ts["ecu_blend_weight"])
     driver_only = (w == 0.0) & (ts["ecu_mode"] == Mode.DRIVER_ONLY)
     assert driver_only.sum() > 2000
-    np.testing.assert_allclose(
-        torque[driver_only], ts["torque_driver_nm"][driver_only], atol=0.6
-    )
+    np.testing.assert_allclose(torque[driver_only], ts["torque_driver_nm"][driver_only], atol=0.6)
     assert s["bus"]["ecu_rx_fault_count"] == 0 and s["bus"]["mcu_command_rejected"] == 0
 
 
