@@ -75,7 +75,7 @@ from tval_ecu.core.controller.regulation import (
 )
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu
 from tval_ecu.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -241,8 +241,14 @@ def tval_step(
         rear_slip = (float(weights @ particles[2]) * r - speed) / max(
             abs(speed), SLIP_SPEED_FLOOR_M_S
         )
+    present_n = rear_force_now_n
     if abs(rear_slip) > tuning.max_rear_slip:
-        grip_n = SPIN_CUT * min(abs(rear_force_now_n), max(peak_mu, 0.0) * fz_rear_n)
+        # Spinning: the force now is the belief's friction at the measured slip (on the
+        # flat part of the curve the slip's noise hardly matters), without the
+        # estimator's one-cycle lag; the front wheel answers it at once.
+        b, c, d, e = particles[3], particles[4], particles[5], particles[6]
+        present_n = float(weights @ mu(np.full_like(b, rear_slip), b, c, d, e)) * fz_rear_n
+        grip_n = SPIN_CUT * min(abs(present_n), max(peak_mu, 0.0) * fz_rear_n)
         if not math.isfinite(grip_n):
             grip_n = 0.0
         if rear_slip > 0.0:
@@ -259,12 +265,12 @@ def tval_step(
         # less than the belief says, and the front must not brake against the rest.
         balance_n = (rear_nm - f_rr * r * fz_rear_n - inertia_nm) / r
         f_rear = float(weights @ np.clip(balance_n, -peak_force_n, peak_force_n))
-        if feedback and math.isfinite(rear_force_now_n):
+        if feedback and math.isfinite(present_n):
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
-                f_rear = min(f_rear, rear_force_now_n + max(change_n, 0.0))
+                f_rear = min(f_rear, present_n + max(change_n, 0.0))
             else:
-                f_rear = max(f_rear, rear_force_now_n + min(change_n, 0.0))
+                f_rear = max(f_rear, present_n + min(change_n, 0.0))
         f_front = force_ref - f_rear
         return f_rear, f_front, r * f_front + f_rr * r * fz_front_n + inertia_nm
 
