@@ -37,10 +37,11 @@ def tval_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
-    """Measured (seed 7): D error at the cycles' ends +5.7 % (dry, the start-up cycle at
-    2 m/s), +4.5 % (the wet set), +2.3 % (snow); seed 8: +1.9, +3.1, +2.3 %. The start-up
-    cycle is the weak one (on eudc-mixed too: +6.1 % with seed 1), so it has its own
-    bound; the others are held to the issue's 5 %.
+    """Measured (seed 7): D error at the cycles' ends +2.5 % (dry, the start-up cycle at
+    2 m/s), +4.0 % (the wet set), +2.3 % (snow); seed 8: +2.5, +4.0, +2.7 %. The start-up
+    cycle at 2 m/s is the weak one (before the reactive front answered the measured slip
+    it ended at +5.7 % with seed 7), so it has its own bound; the others are held to the
+    issue's 5 %.
     """
     figures = tval_run.summary["tval"]
     cycles = figures["cycles"]
