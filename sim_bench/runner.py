@@ -142,26 +142,42 @@ def run_on_bus(
 
 
 def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -> None:
-    """Store what TVAL_SAFETY, TVAL_LEARNING and TVAL_STATUS said at tick ``k``."""
-    saf = tick.safety
-    if saf.valid:
-        for key, value in (
-            ("est_stop_dist_min_m", saf.stop_dist_min_m),
-            ("est_v_crit_m_s", saf.v_crit_m_s),
-            ("est_k_us", saf.k_us),
-        ):
-            if value is not None:
-                rec[key][k] = value
-    lrn = tick.learning
-    if lrn.valid:
-        for key, value in (
-            ("est_fmax_rear_n", lrn.fmax_rear_n),
-            ("est_fmax_rear_std_fine_n", lrn.fmax_rear_std_n),
-            ("est_energy_ratio", lrn.energy_ratio),
-            ("est_dcee_increment_nm", lrn.dcee_increment_nm),
-        ):
-            if value is not None:
-                rec[key][k] = value
+    """Store what TVAL_ESTIMATE, TVAL_SAFETY, TVAL_LEARNING and TVAL_STATUS said at ``k``."""
+    est, saf, lrn = tick.estimate, tick.safety, tick.learning
+    groups = (
+        (
+            est.valid,
+            (
+                ("est_mu_front", est.mu_front),
+                ("est_mu_rear", est.mu_rear),
+                ("est_peak_mu", est.peak_mu),
+                ("est_peak_mu_std", est.peak_mu_std),
+                ("est_fmax_rear_std_n", est.fmax_rear_std_n),
+            ),
+        ),
+        (
+            saf.valid,
+            (
+                ("est_stop_dist_min_m", saf.stop_dist_min_m),
+                ("est_v_crit_m_s", saf.v_crit_m_s),
+                ("est_k_us", saf.k_us),
+            ),
+        ),
+        (
+            lrn.valid,
+            (
+                ("est_fmax_rear_n", lrn.fmax_rear_n),
+                ("est_fmax_rear_std_fine_n", lrn.fmax_rear_std_n),
+                ("est_energy_ratio", lrn.energy_ratio),
+                ("est_dcee_increment_nm", lrn.dcee_increment_nm),
+            ),
+        ),
+    )
+    for valid, pairs in groups:
+        if valid:
+            for key, value in pairs:
+                if value is not None:
+                    rec[key][k] = value
     st = tick.status
     if st is not None:
         rec["ecu_blend_weight"][k] = st.blend_weight
@@ -272,15 +288,6 @@ def _simulate(
                     rec_w["torque_driver_nm"][k] = driver_torque
                     mcu_fallback[k] = tick.mcu_fallback
                     ecu_mode[k] = tick.ecu_mode
-                    if tick.estimate.valid:
-                        e = tick.estimate
-                        for key, value in zip(
-                            ESTIMATE_KEYS[:5],
-                            (e.mu_front, e.mu_rear, e.peak_mu, e.peak_mu_std, e.fmax_rear_std_n),
-                            strict=True,
-                        ):
-                            if value is not None:
-                                rec_est[key][k] = value
                     _record_ecu_figures(rec_est, k, tick)
                 omega_start = state.omega_rad_s
                 idx = schedule.index_at(t_ns)

@@ -141,3 +141,26 @@ def test_overruns_and_step_time_reach_status_and_diag(buses):
     app.cycle(11 * P)
     sent = {m.arbitration_id: m for m in received(bench)}
     assert not frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0]).fault_overrun
+
+
+def test_three_overruns_in_a_row_keep_the_fault_set_until_the_recovery(buses):
+    ecu_bus, bench = buses
+    app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
+    counters: dict[str, int] = {}
+
+    def cycle(k):
+        send_inputs(bench, k, counters)
+        app.cycle(k * P)
+        sent = {m.arbitration_id: m for m in received(bench)}
+        return frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
+
+    for k in range(10):
+        cycle(k)
+    for k in range(10, 13):  # the scheduler reports an overrun before each of 3 cycles
+        app.note_overrun(k - 9)
+        assert cycle(k).fault_overrun
+    assert app.state.degraded
+    recover = app.config.step.overrun_recover_cycles
+    for k in range(13, 13 + recover - 1):
+        assert cycle(k).fault_overrun  # degraded: still flagged
+    assert not cycle(13 + recover - 1).fault_overrun and not app.state.degraded

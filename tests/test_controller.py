@@ -208,6 +208,7 @@ def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak
         0.0,
         math.nan,
         allowed,
+        False,
         state,
         TUNING,
         policy,

@@ -167,3 +167,46 @@ def test_bad_parameters_raise():
         dataclasses.replace(PARAMS, fallback_ramp_nm_s=0.0)
     with pytest.raises(ValueError, match="period_ns"):
         dataclasses.replace(PARAMS, period_ns=0)
+
+
+def test_a_run_of_overruns_degrades_to_the_driver_on_the_ramp_and_recovers():
+    """3 overrunning cycles in a row: TVAL's request goes off, w1 ramps down by 1/Delta_P
+    per cycle and FAULT_OVERRUN stays set; 100 clean cycles in a row: it recovers."""
+    from tval_ecu.core.controller.tval import TvalPolicy
+    from tval_ecu.core.estimator.filter import EstimatorParams
+
+    params = dataclasses.replace(
+        PARAMS, estimator=EstimatorParams(n_particles=500), policy=TvalPolicy.ALWAYS_ON
+    )
+    state = EcuState.initial(params)
+
+    def cycle(k, overrun=False):
+        base = inputs(k, 0.0)
+        inp = dataclasses.replace(
+            base,
+            wheel_speeds=dataclasses.replace(base.wheel_speeds, fresh=True),
+            gnss=dataclasses.replace(base.gnss, fresh=k % 10 == 0),
+            health=RuntimeHealth(0, 0, overrun, 0),
+        )
+        return ecu_step(inp, state, params)
+
+    for k in range(300):
+        out, state = cycle(k)
+    assert out.status.blend_weight == 1.0 and out.status.mode is Mode.TVAL_ACTIVE
+    k = 300
+    for i in range(3):  # two overruns in a row are tolerated, the third degrades
+        out, state = cycle(k, overrun=True)
+        k += 1
+        assert out.status.fault_overrun
+        assert state.degraded is (i == 2)
+    weights = []
+    for _ in range(99):  # 99 clean cycles: still degraded
+        out, state = cycle(k)
+        k += 1
+        weights.append(out.status.blend_weight)
+        assert out.status.fault_overrun and state.degraded
+    assert weights[0] == pytest.approx(0.98) and weights[98] == 0.0
+    assert np.all(np.diff(weights) >= -0.01 - 1e-12)  # the Delta_P ramp, not a step
+    out, state = cycle(k)  # the 100th clean cycle: recovered, and TVAL ramps in again
+    assert not state.degraded and not out.status.fault_overrun
+    assert out.status.blend_weight == pytest.approx(0.01)

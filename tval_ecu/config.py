@@ -13,6 +13,8 @@ Tables and keys (defaults in brackets)::
     period_ms = 10                      # base period; every DBC cycle time is a multiple
     max_rx_frames = 64                  # frames taken per cycle, the rest wait
     gc_slack_ms = 2                     # slack needed for a GC run after a cycle
+    overrun_degrade_cycles = 3          # overruns in a row that degrade TVAL to the driver
+    overrun_recover_cycles = 100        # clean cycles in a row that end the degraded mode
 
     [fallback]
     hold_ms = 50                        # hold time before the ramp to the driver
@@ -88,7 +90,13 @@ def default_config(vehicle: VehicleParams | None = None) -> EcuConfig:
 
 _KEYS: dict[str, tuple[str, ...]] = {
     "tval": ("policy",),
-    "cycle": ("period_ms", "max_rx_frames", "gc_slack_ms"),
+    "cycle": (
+        "period_ms",
+        "max_rx_frames",
+        "gc_slack_ms",
+        "overrun_degrade_cycles",
+        "overrun_recover_cycles",
+    ),
     "fallback": ("hold_ms", "ramp_nm_s"),
     "monitor": ("timeout_periods", "max_counter_delta", "errors_to_invalid", "frames_to_recover"),
     "estimator": (
@@ -186,6 +194,16 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
             estimator_seed=seed,
             tuning=tuning,
             policy=policy,
+            overrun_degrade_cycles=_int(
+                cyc.get("overrun_degrade_cycles", 3),
+                f"{where}: [cycle].overrun_degrade_cycles",
+                1,
+            ),
+            overrun_recover_cycles=_int(
+                cyc.get("overrun_recover_cycles", 100),
+                f"{where}: [cycle].overrun_recover_cycles",
+                1,
+            ),
         )
     except ValueError as exc:
         raise EcuConfigError(f"{where}: {exc}") from exc
@@ -250,6 +268,8 @@ def config_to_dict(config: EcuConfig) -> dict[str, Any]:
         "estimator_seed": step.estimator_seed,
         "tuning": dataclasses.asdict(step.tuning),
         "policy": step.policy.value,
+        "overrun_degrade_cycles": step.overrun_degrade_cycles,
+        "overrun_recover_cycles": step.overrun_recover_cycles,
         "monitor": dataclasses.asdict(config.monitor),
         "max_rx_frames": config.max_rx_frames,
         "gc_slack_ns": config.gc_slack_ns,
@@ -268,6 +288,8 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
             estimator_seed=int(data["estimator_seed"]),
             tuning=_tuning_from(data["tuning"]),
             policy=TvalPolicy(data["policy"]),
+            overrun_degrade_cycles=int(data["overrun_degrade_cycles"]),
+            overrun_recover_cycles=int(data["overrun_recover_cycles"]),
         )
         step.vehicle.validate(where)
         return EcuConfig(

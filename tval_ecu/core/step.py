@@ -121,10 +121,15 @@ class EcuParams:
     estimator_seed: int = 0
     tuning: TvalTuning = field(default_factory=TvalTuning)
     policy: TvalPolicy = TvalPolicy.REGULATED
+    overrun_degrade_cycles: int = 3
+    overrun_recover_cycles: int = 100
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
             raise ValueError(f"period_ns = {self.period_ns} must be > 0")
+        for name in ("overrun_degrade_cycles", "overrun_recover_cycles"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} = {getattr(self, name)} must be >= 1")
         if self.fallback_hold_ns < 0:
             raise ValueError(f"fallback_hold_ns = {self.fallback_hold_ns} must be >= 0")
         if not (math.isfinite(self.fallback_ramp_nm_s) and self.fallback_ramp_nm_s > 0.0):
@@ -145,6 +150,9 @@ class EcuState:
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
     tval: TvalState = field(default_factory=TvalState)
+    overrun_run: int = 0
+    clean_run: int = 0
+    degraded: bool = False
 
     @classmethod
     def initial(cls, params: EcuParams) -> EcuState:
@@ -356,6 +364,7 @@ def _controller(
     params: EcuParams,
     sensors_ok: bool,
     target: Torques | None,
+    degraded: bool,
 ) -> tuple[TvalDecision | None, TvalState]:
     """Run the TVAL controller when there is a belief and a driver request to work with."""
     pf = state.filter
@@ -389,12 +398,30 @@ def _controller(
         0.5 * (state.torque_nm[2] + state.torque_nm[3]),
         _measured_rear_slip(inputs, float(est.mean[0]), pf.model.radius_m),
         allowed,
+        degraded,
         tval_state,
         params.tuning,
         params.policy,
         params.period_ns,
         params.estimator.wheel_speed_variance_rad2_s2,
     )
+
+
+def _overrun_policy(overrun: bool, state: EcuState, params: EcuParams) -> tuple[int, int, bool]:
+    """Degraded mode on overruns: (overruns in a row, clean cycles in a row, degraded).
+
+    ``overrun_degrade_cycles`` overrunning cycles in a row make the ECU degraded: TVAL's
+    request is off, so w1 ramps to the driver over Delta_P, and ``FAULT_OVERRUN`` stays
+    set. It recovers after ``overrun_recover_cycles`` cycles in a row without an overrun.
+    """
+    run = state.overrun_run + 1 if overrun else 0
+    clean = 0 if overrun else state.clean_run + 1
+    degraded = state.degraded
+    if not degraded and run >= params.overrun_degrade_cycles:
+        degraded = True
+    elif degraded and clean >= params.overrun_recover_cycles:
+        degraded = False
+    return run, clean, degraded
 
 
 def _measured_rear_slip(inputs: EcuInputs, speed_m_s: float, radius_m: float) -> float:
@@ -449,12 +476,19 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
     est = _run_estimator(inputs, state, params, sensors_ok)
-    decision, tval_state = _controller(inputs, est, state, params, sensors_ok, target)
+    h = inputs.health
+    overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
+    decision, tval_state = _controller(inputs, est, state, params, sensors_ok, target, degraded)
     torques, new_state = arbitrate(
         inputs.t_ns, _blended(target, decision), sensors_ok, state, params
     )
     new_state = replace(
-        new_state, mode=_tval_mode(new_state.mode, decision, params.policy), tval=tval_state
+        new_state,
+        mode=_tval_mode(new_state.mode, decision, params.policy),
+        tval=tval_state,
+        overrun_run=overrun_run,
+        clean_run=clean_run,
+        degraded=degraded,
     )
     t = inputs.t_ns
     if est is not None:
@@ -468,7 +502,6 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
             retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
         )
     estimate, safety, learning = _published(est, decision, sensors_ok)
-    h = inputs.health
     active = decision is not None and decision.weight > 0.0
     status = TvalStatus(
         mode=new_state.mode,
@@ -481,7 +514,7 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
         fault_gnss=not gnss_ok,
         fault_driver_demand=target is None,
         fault_rain_light=not inputs.rain_light.valid,
-        fault_overrun=h.overrun_last_cycle,
+        fault_overrun=h.overrun_last_cycle or degraded,
         fault_estimator=not estimate.valid,
         est_reinit=t < new_state.reinit_flag_until_ns,
         est_meas_rejected=t < new_state.rejected_flag_until_ns,

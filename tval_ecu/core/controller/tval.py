@@ -167,6 +167,7 @@ def tval_step(
     rear_applied_nm: float,
     rear_slip: float,
     allowed: bool,
+    degraded: bool,
     state: TvalState,
     tuning: TvalTuning,
     policy: TvalPolicy,
@@ -197,6 +198,9 @@ def tval_step(
     allowed
         Whether TVAL may act at all (valid inputs, valid estimate, no fallback); when
         False the counter is cleared and the request is off.
+    degraded
+        The runtime is degraded (a run of overruns): the request is off, so w1 ramps
+        down over Delta_P.
     state, tuning, policy
         Controller state, tuning and policy.
     period_ns
@@ -318,6 +322,7 @@ def tval_step(
         request = energy and stable and available
     else:
         request = policy is TvalPolicy.ALWAYS_ON
+    request = request and not degraded
     count = request_counter(state.count, request and allowed, n_steps) if allowed else 0
     weight = count / n_steps
     # Blending (eq. linmapweight) on the DCEE wheel; the reactive wheel answers the
