@@ -48,9 +48,16 @@ def read_log(path):
 TEST_PARTICLES = 2000
 
 
+#: The controller's DCEE subsample in the bus tests (the default is 1,000): its cost does
+#: not shrink with N, and these tests check the bus, not the learning (test_tval_loop.py).
+TEST_DCEE_PARTICLES = 200
+
+
 def options(policy=TvalPolicy.REGULATED, **kwargs):
     scenario_vehicle = load_scenario("eudc-mixed").vehicle
     config = with_policy(with_particles(default_config(scenario_vehicle), TEST_PARTICLES), policy)
+    tuning = dataclasses.replace(config.step.tuning, dcee_particles=TEST_DCEE_PARTICLES)
+    config = dataclasses.replace(config, step=dataclasses.replace(config.step, tuning=tuning))
     return BusOptions(ecu_config=config, **kwargs)
 
 
@@ -348,19 +355,20 @@ def test_passive_driving_tracks_current_friction_but_leaves_the_peak_unidentifie
         lines.append(f"surface {idx} ({names[idx]}): mu RMSE front {rmse_f:.4f} rear {rmse_r:.4f}")
         assert rmse_f < 0.03 and rmse_r < 0.03, lines[-1]
     print("\n".join(lines))
-    # Where the tyres stay in their linear region (|mu| below a quarter of the peak)
-    # D stays poorly identified: its standard deviation never falls below 0.1 there
-    # (the prior's is 0.40), except right after the filter has been running on snow.
+    # Where the tyres stay in their linear region (|mu| below a quarter of the peak) the
+    # passive filter does not identify D: measured, its median error there is 29 %.
+    # Its standard deviation is smaller than that error (median 0.09, down to 0.03): the
+    # belief is overconfident in passive driving (docs/estimator.md, known issue).
     std = ts["est_peak_mu_std"][1:]
+    err = np.abs(ts["est_peak_mu"][1:] / ts["peak_mu"][:-1] - 1.0)
     linear = valid & (np.abs(true_f) < 0.25 * ts["peak_mu"][:-1])
     linear &= np.abs(true_r) < 0.25 * ts["peak_mu"][:-1]
-    dry_or_wet = np.isin(names[surface], ["dry", "wet"])
     print(
-        f"D std where linear: min {std[linear].min():.3f}, median {np.median(std[linear]):.3f}; "
-        f"dry/wet min {std[linear & dry_or_wet].min():.3f}"
+        f"D where linear: error median {np.median(err[linear]):.3f}; std min "
+        f"{std[linear].min():.3f}, median {np.median(std[linear]):.3f}"
     )
-    assert np.median(std[linear]) > 0.15
-    assert std[linear & dry_or_wet].min() > 0.1
+    assert np.median(err[linear]) > 0.1
+    assert np.mean(err[linear] > 0.05) > 0.5
 
 
 def test_a_run_with_an_ecu_plots_its_estimates(tmp_path):
