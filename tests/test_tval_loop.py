@@ -54,10 +54,11 @@ def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
         assert c["fmax_rear_std_reduction_pct"] >= 90.0, c
         assert c["t_end_s"] - c["t_start_s"] < 4.0  # ramps of 1 s and the active phase
     assert figures["identified_after_full_median_s"] <= 0.5
-    # Each cycle starts within 0.6 s of the road change (the rain sensor's delay on the
-    # wet set is 0.5 s).
+    # Each cycle starts within 0.3 s of the rain sensor's change (at 15.5 s on the wet
+    # set, whose sensor lags the road by 0.5 s, and at 28 s on snow): the time rho takes
+    # to pass k_s2 on the reset belief.
     starts = [c["t_start_s"] for c in cycles]
-    assert starts[1] == pytest.approx(15.5, abs=0.1) and starts[2] == pytest.approx(28.0, abs=0.1)
+    assert 15.5 < starts[1] < 15.8 and 28.0 < starts[2] < 28.3
 
 
 @pytest.mark.slow
