@@ -4,7 +4,8 @@
 process, lock-stepped with the bench on python-can's virtual bus (deterministic, faster
 than real time), and writes timeseries.npz, summary.json, the plots and the bus log.
 ``tval-bench replay LOG --check`` replays a logged trace through the ECU and compares the
-outputs. Exit codes: 0 done (replay: identical), 1 replay differs, 2 bad input (scenario,
+outputs; ``tval-bench compare DIR_A DIR_B`` prints two runs' headline figures side by
+side. Exit codes: 0 done (replay: identical), 1 replay differs, 2 bad input (scenario,
 options, DBC, unreadable trace), 3 bus not available, 130 interrupted (the bus log is
 still closed complete).
 """
@@ -34,7 +35,7 @@ from sim_bench.replay import (
     write_outputs,
     write_reference,
 )
-from sim_bench.report import comparison, write_run
+from sim_bench.report import SummaryError, compare_table, comparison, read_summary, write_run
 from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
@@ -161,6 +162,9 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_bus_arguments(rep)
     sub.add_parser("scenarios", help="list the built-in scenarios")
+    cmp = sub.add_parser("compare", help="print the headline figures of two runs side by side")
+    cmp.add_argument("run_a", type=Path, help="output folder of a run (with summary.json)")
+    cmp.add_argument("run_b", type=Path, help="output folder of another run")
     return parser
 
 
@@ -268,6 +272,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "scenarios":
         print("\n".join(builtin_scenarios()))
+        return 0
+    if args.command == "compare":
+        try:
+            rows = [read_summary(args.run_a), read_summary(args.run_b)]
+        except SummaryError as exc:
+            print(f"tval-bench: error: {exc}", file=sys.stderr)
+            return 2
+        print(compare_table(rows, [str(args.run_a), str(args.run_b)]))
         return 0
     if args.command == "replay":
         try:

@@ -64,6 +64,53 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+class SummaryError(ValueError):
+    """A run folder whose summary.json is missing or is not a run's summary."""
+
+
+def read_summary(run_dir: Path) -> dict[str, Any]:
+    """The summary.json of a run folder (clear errors for a missing or corrupt file)."""
+    path = run_dir / "summary.json"
+    try:
+        data = json.loads(path.read_text("utf-8"))
+    except FileNotFoundError as exc:
+        raise SummaryError(f"{path} not found: is {run_dir} a tval-bench run folder?") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SummaryError(f"{path} is not readable JSON: {exc}") from exc
+    if not isinstance(data, dict) or "scenario" not in data or "mean_power_kw" not in data:
+        raise SummaryError(f"{path} is not the summary of a tval-bench run")
+    return data
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.3g}" if abs(value) < 1000 else f"{value:.0f}"
+    if isinstance(value, dict):
+        return ", ".join(f"{k} {_cell(v)}" for k, v in value.items()) or "-"
+    return str(value)
+
+
+def compare_table(summaries: list[dict[str, Any]], names: list[str]) -> str:
+    """The headline figures of several runs as a plain-text table, one column per run."""
+    rows = [("scenario", [s.get("scenario") for s in summaries])]
+    rows += [("seed", [s.get("seed") for s in summaries])]
+    rows += [("tval_policy", [s.get("tval_policy") for s in summaries])]
+    heads = [headline(s) for s in summaries]
+    for key in heads[0]:
+        rows.append((key, [h.get(key) for h in heads]))
+    width = max(len(k) for k, _ in rows)
+    cells = [[_cell(v) for v in values] for _, values in rows]
+    col = [max(len(names[i]), *(len(c[i]) for c in cells)) for i in range(len(names))]
+    lines = [" " * width + "  " + "  ".join(n.ljust(col[i]) for i, n in enumerate(names))]
+    for (key, _), row in zip(rows, cells, strict=True):
+        lines.append(
+            key.ljust(width) + "  " + "  ".join(c.ljust(col[i]) for i, c in enumerate(row))
+        )
+    return "\n".join(line.rstrip() for line in lines)
+
+
 def comparison(main: RunResult, baselines: dict[str, RunResult]) -> dict[str, Any]:
     """Headline figures of the main run and its baselines, keyed by TVAL policy.
 
