@@ -21,7 +21,7 @@ from can import Message
 
 from sim_bench.driver import DriverGains
 from tval_ecu.can import frames
-from tval_ecu.can.bus import is_special
+from tval_ecu.can.bus import feed
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MonitorParams, ReceiveMonitor
 from tval_ecu.core.allocation import driver_wheel_torques
@@ -179,13 +179,7 @@ class MotorController:
 
     def on_frame(self, msg: Message, t_ns: int) -> None:
         """Take one frame from the bus."""
-        self.monitor.on_frame(
-            msg.arbitration_id,
-            msg.data,
-            t_ns,
-            is_extended=msg.is_extended_id,
-            is_special=is_special(msg),
-        )
+        feed(self.monitor, msg, t_ns)
 
     def torques(self, t_ns: int) -> FloatArray:
         """Torques applied from ``t_ns`` on (N m, FL FR RL RR)."""

@@ -198,6 +198,7 @@ def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak
     return tval_step(
         x,
         w,
+        x @ w,
         peak,
         MODEL,
         FZ_F,

@@ -12,6 +12,9 @@ from typing import Any
 
 import can
 
+from tval_ecu.can.dbc import FrameFault
+from tval_ecu.can.monitor import ReceiveMonitor
+
 #: Interface and channel of the embedded default bus: python-can's in-process virtual bus.
 DEFAULT_INTERFACE = "virtual"
 DEFAULT_CHANNEL = "tval"
@@ -82,3 +85,14 @@ def drain(bus: can.BusABC, max_frames: int) -> tuple[list[can.Message], bool]:
 def is_special(msg: can.Message) -> bool:
     """Error, remote and CAN FD frames: not part of tval's classic-CAN data traffic."""
     return bool(msg.is_error_frame or msg.is_remote_frame or msg.is_fd)
+
+
+def feed(monitor: ReceiveMonitor, msg: can.Message, t_ns: int) -> FrameFault | None:
+    """Hand one python-can frame to a receive monitor (see ``ReceiveMonitor.on_frame``)."""
+    return monitor.on_frame(
+        msg.arbitration_id,
+        msg.data,
+        t_ns,
+        is_extended=msg.is_extended_id,
+        is_special=is_special(msg),
+    )

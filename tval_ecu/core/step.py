@@ -387,7 +387,8 @@ def _controller(
     fz_f, fz_r = pf.model.wheel_loads_n(est.accel_m_s2)
     return tval_step(
         pf.particles,
-        pf.weights(),
+        pf.weights,
+        est.mean,
         est.peak_mu,
         pf.model,
         fz_f,

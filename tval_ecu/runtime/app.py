@@ -28,7 +28,7 @@ from typing import Any
 import can
 
 from tval_ecu.can import frames
-from tval_ecu.can.bus import drain, is_special
+from tval_ecu.can.bus import drain, feed
 from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
 from tval_ecu.config import EcuConfig
@@ -149,13 +149,7 @@ class EcuApp:
         c.frames_received += len(rx)
         c.rx_backlog_cycles += backlog
         for msg in rx:
-            self.monitor.on_frame(
-                msg.arbitration_id,
-                msg.data,
-                t_ns,
-                is_extended=msg.is_extended_id,
-                is_special=is_special(msg),
-            )
+            feed(self.monitor, msg, t_ns)
         self.monitor.update(t_ns)
         inputs = EcuInputs(
             t_ns=t_ns,

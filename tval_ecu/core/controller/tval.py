@@ -157,6 +157,7 @@ def dcee_horizon_s(tuning: TvalTuning, speed_m_s: float, period_s: float) -> flo
 def tval_step(
     particles: FloatArray,
     weights: FloatArray,
+    mean_state: FloatArray,
     peak_mu: float,
     model: LongitudinalModel,
     fz_front_n: float,
@@ -180,6 +181,8 @@ def tval_step(
     ----------
     particles, weights
         The estimator's belief after this cycle's update.
+    mean_state
+        Its weighted mean (the estimate's, so it is not computed twice).
     peak_mu
         Estimated peak friction D (weighted mean).
     model
@@ -220,7 +223,7 @@ def tval_step(
         state.front_nm,
         fz_front_n,
         fz_rear_n,
-        dcee_horizon_s(tuning, float(weights @ particles[0]), dt_s),
+        dcee_horizon_s(tuning, float(mean_state[0]), dt_s),
         dt_s,
         tuning.increments_nm,
         limits,
@@ -241,17 +244,15 @@ def tval_step(
     # 100 N m per cycle (at low speed a wheel spins up to a slip of 1 within a few
     # cycles). The slip is the measured one where the wheel speeds are fresh.
     if not math.isfinite(rear_slip):
-        speed = float(weights @ particles[0])
-        rear_slip = (float(weights @ particles[2]) * r - speed) / max(
-            abs(speed), SLIP_SPEED_FLOOR_M_S
-        )
+        speed = float(mean_state[0])
+        rear_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
     present_n = rear_force_now_n
     if abs(rear_slip) > tuning.max_rear_slip:
         # Spinning: the force now is the belief's friction at the measured slip (on the
         # flat part of the curve the slip's noise hardly matters), without the
         # estimator's one-cycle lag; the front wheel answers it at once.
         b, c, d, e = particles[3], particles[4], particles[5], particles[6]
-        present_n = float(weights @ mu(np.full_like(b, rear_slip), b, c, d, e)) * fz_rear_n
+        present_n = float(weights @ mu(rear_slip, b, c, d, e)) * fz_rear_n
         grip_n = SPIN_CUT * min(abs(present_n), max(peak_mu, 0.0) * fz_rear_n)
         if not math.isfinite(grip_n):
             grip_n = 0.0

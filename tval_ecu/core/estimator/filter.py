@@ -173,6 +173,7 @@ class ParticleFilter:
         self.log_weights = np.zeros(n)
         self.theta0 = np.empty((4, n))
         self.initialised = False
+        self._weights = np.full(n, 1.0 / n)
         self.counters = FilterCounters()
         self.bandwidth = kernel_bandwidth(n, N_DIMS)
         self._shrink = math.sqrt(1.0 - self.bandwidth * self.bandwidth)
@@ -181,9 +182,10 @@ class ParticleFilter:
         self._accel_m_s2 = 0.0
         self._gated_steps = 0
 
+    @property
     def weights(self) -> FloatArray:
-        """Normalised weights of the particles (a new array)."""
-        return normalized_weights(self.log_weights)
+        """Normalised weights of the particles after the last step (shared, not a copy)."""
+        return self._weights
 
     # -- initialisation -----------------------------------------------------------------
 
@@ -359,6 +361,7 @@ class ParticleFilter:
             c.resamples += 1
             resampled = True
 
+        self._weights = weights
         mean, cov_diag = weighted_mean_var(x, weights)
         self._accel_m_s2 = float(accel @ weights)
         d_mean, d_var = float(mean[D_ROW]), float(cov_diag[D_ROW])
