@@ -35,7 +35,15 @@ from sim_bench.replay import (
     write_outputs,
     write_reference,
 )
-from sim_bench.report import SummaryError, compare_table, comparison, read_summary, write_run
+from sim_bench.report import (
+    SummaryError,
+    compare_table,
+    comparison,
+    read_summary,
+    report_from_dir,
+    write_report,
+    write_run,
+)
 from sim_bench.runner import RunResult, run_offline, run_on_bus
 from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
@@ -162,6 +170,12 @@ def _parser() -> argparse.ArgumentParser:
     )
     add_bus_arguments(rep)
     sub.add_parser("scenarios", help="list the built-in scenarios")
+    rpt = sub.add_parser(
+        "report",
+        help="rebuild report.md and the figures of an existing run folder (and its baselines)",
+    )
+    rpt.add_argument("run_dir", type=Path, help="output folder of a run (with summary.json)")
+    rpt.add_argument("--no-plots", action="store_true", help="only report.md, no PNG figures")
     cmp = sub.add_parser("compare", help="print the headline figures of two runs side by side")
     cmp.add_argument("run_a", type=Path, help="output folder of a run (with summary.json)")
     cmp.add_argument("run_b", type=Path, help="output folder of another run")
@@ -281,6 +295,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         print(compare_table(rows, [str(args.run_a), str(args.run_b)]))
         return 0
+    if args.command == "report":
+        try:
+            files = report_from_dir(args.run_dir, plots=not args.no_plots)
+        except SummaryError as exc:
+            print(f"tval-bench: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"wrote {len(files)} files to {args.run_dir}")
+        return 0
     if args.command == "replay":
         try:
             return _replay(args)
@@ -309,8 +331,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 out = args.out / "baselines" / name
                 out.mkdir(parents=True, exist_ok=True)
                 baselines[name] = _run(args, stop, TvalPolicy(name), out)
-                write_run(baselines[name], out, plots=not args.no_plots)
-            result.summary["comparison"] = comparison(result, baselines)
+                run = baselines[name]
+                write_run(run, out)
+                write_report(out, run.timeseries, run.summary, plots=not args.no_plots)
+            result.summary["comparison"] = comparison(
+                result.summary, {name: r.summary for name, r in baselines.items()}
+            )
     except INPUT_ERRORS as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2
@@ -325,14 +351,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             signal.signal(sig, handler)
     if result.summary["interrupted"]:
         # Ctrl-C or SIGTERM: what ran is written, marked interrupted, without plots.
-        write_run(result, args.out, plots=False)
+        write_run(result, args.out)
         print(
             f"tval-bench: interrupted after {result.summary['sim_s']:.2f} s simulated; the bus "
             f"log was closed complete and {args.out / 'summary.json'} says interrupted",
             file=sys.stderr,
         )
         return 130
-    files = write_run(result, args.out, plots=not args.no_plots)
+    files = write_run(result, args.out)
+    files += write_report(
+        args.out,
+        result.timeseries,
+        result.summary,
+        {name: (r.timeseries, r.summary) for name, r in baselines.items()},
+        plots=not args.no_plots,
+    )
     if not args.quiet:
         s = result.summary
         print(

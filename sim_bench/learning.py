@@ -22,6 +22,9 @@ Definitions:
   (``FMAX_REAR_STD_FINE``) and :math:`\sigma_{F,prior} = \sigma_{D,prior} F_{z,r}` the
   prior's (D uniform on the prior box, :math:`F_{z,r} = F^*_r / \hat D` at the same
   tick); the variance reduction is reported too, as the paper's -99.998 % reads as one.
+- **D error after a change**: :math:`(\hat D - D)/D` at ``AFTER_CHANGE_S`` after the
+  start and after each surface change (or at the segment's last tick if it is shorter),
+  for every policy: it compares TVAL with the passive filter and torque vectoring always on.
 - **Acceleration error**: the plant's acceleration minus the one the driver's demand
   gives the car, :math:`a_{ref} - g f_{rr} - c_d v |v| / m` (the driver's torques are
   sized for :math:`a_{ref}` with the wheel inertia; rolling resistance and drag act on
@@ -44,6 +47,9 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Relative D error within which the road counts as identified.
 IDENTIFIED_FRACTION = 0.05
+#: Time after the start and after each surface change at which the D error of every
+#: policy is compared (the length of one learning cycle, driver to driver, in the paper).
+AFTER_CHANGE_S = 2.5
 
 _D_LO, _D_HI = PRIOR_BOX["D"]
 PRIOR_D_STD = (_D_HI - _D_LO) / math.sqrt(12.0)
@@ -137,6 +143,24 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
                 "v_crit_min_m_s": float(np.nanmin(ts["est_v_crit_m_s"][first : last + 1])),
             }
         )
+    after_change: list[dict[str, Any]] = []
+    after_by_surface: dict[str, float] = {}
+    starts = np.concatenate(([0], np.flatnonzero(np.diff(ts["surface_index"])) + 1))
+    seg_ends = np.concatenate((starts[1:] - 1, [t.size - 1]))
+    for first, last in zip(starts.tolist(), seg_ends.tolist(), strict=True):
+        k = min(last, int(np.searchsorted(t, t[first] + AFTER_CHANGE_S - 1e-9)))
+        surface = str(names[int(ts["surface_index"][first])])
+        err_pct = _finite_or_none(float(100.0 * rel[k]))
+        after_change.append(
+            {
+                "t_change_s": float(t[first]),
+                "t_s": float(t[k]),
+                "surface": surface,
+                "d_error_pct": err_pct,
+            }
+        )
+        if err_pct is not None:
+            after_by_surface[surface] = max(after_by_surface.get(surface, 0.0), abs(err_pct))
     by_surface: dict[str, list[float]] = {}
     for c in out_cycles:
         if c["t_full_s"] is not None:
@@ -163,4 +187,6 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
         "accel_error_inactive_m_s2": _stats(err[~active]),
         "active_time_s": float(np.sum(active) * (t[1] - t[0])) if t.size > 1 else 0.0,
         "stability_inhibitions": inhibit_spans,
+        "d_error_after_change": after_change,
+        "d_error_after_change_abs_max_pct_by_surface": after_by_surface,
     }

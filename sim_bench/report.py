@@ -1,4 +1,4 @@
-"""Files a bench run writes: ``timeseries.npz``, ``summary.json`` and PNG plots.
+"""Files a bench run writes: ``timeseries.npz``, ``summary.json``, ``report.md`` and PNGs.
 
 Other tools read these, so the names are a public interface. ``timeseries.npz`` holds at
 least the 1-D arrays ``t_s``, ``speed_m_s``, ``speed_ref_m_s``, ``accel_m_s2``,
@@ -7,6 +7,10 @@ least the 1-D arrays ``t_s``, ``speed_m_s``, ``speed_ref_m_s``, ``accel_m_s2``,
 regeneration) and ``power_regen_w`` (with it), plus per-wheel (n, 4) arrays in the order
 FL, FR, RL, RR and the sensor samples. ``summary.json`` holds at least ``wall_s``,
 ``sim_s``, ``speed_error_max_kmh``, ``mean_power_kw`` and ``mean_power_regen_kw``.
+``report.md`` lays the headline figures next to the paper's and links the figures of
+:mod:`sim_bench.figures`. A run with ``--baselines`` keeps the other policies' runs in
+``baselines/POLICY/``; ``tval-bench report DIR`` rebuilds the report and figures of a run
+folder from these files alone.
 """
 
 from __future__ import annotations
@@ -19,12 +23,9 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from sim_bench.cycles import KMH_PER_M_S
+from sim_bench.figures import write_figures
+from sim_bench.report_md import render_report
 from sim_bench.runner import RunResult
-
-PLOTS = ("speed", "acceleration", "slip", "tyre_forces", "surface", "power")
-#: Written too when an ECU was in the loop (its published estimates against the truth).
-ECU_PLOTS = ("estimate",)
 
 
 def json_safe(value: Any) -> Any:
@@ -61,6 +62,9 @@ def headline(summary: dict[str, Any]) -> dict[str, Any]:
         out["fmax_rear_std_reduction_min_pct"] = tval["fmax_rear_std_reduction_min_pct"]
         out["accel_error_active_m_s2"] = tval["accel_error_active_m_s2"]
         out["stability_inhibition_count"] = len(tval["stability_inhibitions"])
+        out["d_error_after_change_abs_max_pct_by_surface"] = tval.get(
+            "d_error_after_change_abs_max_pct_by_surface"
+        )
     return out
 
 
@@ -111,15 +115,17 @@ def compare_table(summaries: list[dict[str, Any]], names: list[str]) -> str:
     return "\n".join(line.rstrip() for line in lines)
 
 
-def comparison(main: RunResult, baselines: dict[str, RunResult]) -> dict[str, Any]:
+def comparison(main: dict[str, Any], baselines: dict[str, dict[str, Any]]) -> dict[str, Any]:
     """Headline figures of the main run and its baselines, keyed by TVAL policy.
 
-    With a passive (driver-only) run among them, the ratios of mean power against it are
-    added (``power_ratio_vs_passive``, and ``regen_power_ratio_vs_passive_no_regen``:
-    with regeneration against the driver-only run without it, the paper's 1.93 vs 6.84).
+    ``main`` and ``baselines`` are run summaries. With a passive (driver-only) run among
+    them, the ratios of mean power against it are added (``power_ratio_vs_passive``, and
+    ``regen_power_ratio_vs_passive_no_regen``: with regeneration against the driver-only
+    run without it, the paper's 1.93 vs 6.84); with an always-on run, the reduction of
+    mean power against it (``power_reduction_vs_always_on_pct``, the paper's 96 %).
     """
-    runs = {main.summary["tval_policy"]: main.summary}
-    runs.update({name: r.summary for name, r in baselines.items()})
+    runs = {main["tval_policy"]: main}
+    runs.update(baselines)
     out = {name: headline(summary) for name, summary in runs.items()}
     passive = runs.get("passive")
     if passive is not None and passive["mean_power_kw"] > 0:
@@ -130,11 +136,17 @@ def comparison(main: RunResult, baselines: dict[str, RunResult]) -> dict[str, An
             out[name]["regen_power_ratio_vs_passive_no_regen"] = (
                 summary["mean_power_regen_kw"] / passive["mean_power_kw"]
             )
+    always = runs.get("always_on")
+    if always is not None and always["mean_power_kw"] > 0:
+        for name, summary in runs.items():
+            out[name]["power_reduction_vs_always_on_pct"] = 100.0 * (
+                1.0 - summary["mean_power_kw"] / always["mean_power_kw"]
+            )
     return out
 
 
-def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path]:
-    """Write a run's files into ``out_dir`` (created if needed); return their paths."""
+def write_run(result: RunResult, out_dir: Path) -> list[Path]:
+    """Write a run's ``timeseries.npz`` and ``summary.json`` into ``out_dir``."""
     out_dir.mkdir(parents=True, exist_ok=True)
     written = [out_dir / "timeseries.npz", out_dir / "summary.json"]
     np.savez_compressed(written[0], **result.timeseries)  # type: ignore[arg-type]
@@ -142,112 +154,71 @@ def write_run(result: RunResult, out_dir: Path, plots: bool = True) -> list[Path
         json.dumps(json_safe(result.summary), indent=2, sort_keys=True, allow_nan=False) + "\n",
         "utf-8",
     )
-    if plots:
-        written += write_plots(result.timeseries, out_dir)
     return written
 
 
-def write_plots(ts: dict[str, npt.NDArray[Any]], out_dir: Path) -> list[Path]:
-    """PNG plots: speed vs reference, acceleration, slips, tyre forces, surface, power."""
-    # Imported here: matplotlib takes a quarter of a second to import (seconds under
-    # emulation) and only plotting needs it.
-    import matplotlib
+def read_timeseries(run_dir: Path) -> dict[str, npt.NDArray[Any]]:
+    """The ``timeseries.npz`` of a run folder (clear errors for a missing or corrupt file)."""
+    path = run_dir / "timeseries.npz"
+    try:
+        # allow_pickle=False: nothing in a run folder is evaluated as code.
+        with np.load(path, allow_pickle=False) as data:
+            ts = {k: data[k] for k in data.files}
+    except FileNotFoundError as exc:
+        raise SummaryError(f"{path} not found: is {run_dir} a tval-bench run folder?") from exc
+    except (OSError, ValueError, EOFError) as exc:
+        raise SummaryError(f"{path} is not a readable time-series file: {exc}") from exc
+    missing = [k for k in ("t_s", "speed_m_s", "surface_index", "power_w") if k not in ts]
+    if missing:
+        raise SummaryError(f"{path} lacks {', '.join(missing)}: not a tval-bench time series")
+    return ts
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    t = ts["t_s"]
+def baseline_dirs(run_dir: Path) -> dict[str, Path]:
+    """The baseline runs of a run folder (``baselines/POLICY/`` with a summary)."""
+    root = run_dir / "baselines"
+    if not root.is_dir():
+        return {}
+    return {p.name: p for p in sorted(root.iterdir()) if (p / "summary.json").is_file()}
+
+
+def write_report(
+    run_dir: Path,
+    ts: dict[str, npt.NDArray[Any]],
+    summary: dict[str, Any],
+    baselines: dict[str, tuple[dict[str, npt.NDArray[Any]], dict[str, Any]]] | None = None,
+    plots: bool = True,
+) -> list[Path]:
+    """Write the figures and ``report.md`` of a run into ``run_dir``; return their paths.
+
+    ``baselines`` holds the time series and summary of the other policies' runs, keyed by
+    policy; their power and energy go into the power and energy figures, their headline
+    figures into the comparison (``summary["comparison"]`` when the run has one).
+    """
+    baselines = baselines or {}
     paths: list[Path] = []
+    if plots:
+        paths = write_figures(
+            ts, run_dir, summary.get("tval_policy"), {k: v[0] for k, v in baselines.items()}
+        )
+    table = summary.get("comparison")
+    if baselines and summary.get("tval_policy") is not None:
+        # The same figures as summary["comparison"] of a fresh run, from the baselines'
+        # own summaries (a rebuilt report of an older run gets the newer keys too).
+        table = comparison(summary, {k: v[1] for k, v in baselines.items()})
+    side = run_dir / "bus.log.ecu.json"
+    config = side.read_text("utf-8") if side.is_file() else None
+    md = run_dir / "report.md"
+    md.write_text(render_report(summary, table, [p.name for p in paths], config), "utf-8")
+    return [*paths, md]
 
-    def save(fig: Any, name: str) -> None:
-        fig.tight_layout()
-        path = out_dir / f"{name}.png"
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
 
-    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    ax[0].plot(t, ts["speed_ref_m_s"] * KMH_PER_M_S, "k--", lw=1, label="reference")
-    ax[0].plot(t, ts["speed_m_s"] * KMH_PER_M_S, lw=1, label="vehicle")
-    ax[0].set_ylabel("speed (km/h)")
-    ax[0].legend()
-    ax[1].plot(t, (ts["speed_m_s"] - ts["speed_ref_m_s"]) * KMH_PER_M_S, lw=0.8)
-    ax[1].axhline(2.0, color="r", lw=0.8, ls=":")
-    ax[1].axhline(-2.0, color="r", lw=0.8, ls=":")
-    ax[1].set_ylabel("error (km/h)")
-    ax[1].set_xlabel("time (s)")
-    save(fig, "speed")
-
-    fig, ax = plt.subplots(figsize=(10, 4))
-    ax.plot(t, ts["accel_request_m_s2"], lw=0.8, label="driver request")
-    ax.plot(t, ts["accel_m_s2"], lw=0.8, alpha=0.8, label="vehicle")
-    ax.set_ylabel("acceleration (m/s$^2$)")
-    ax.set_xlabel("time (s)")
-    ax.legend()
-    save(fig, "acceleration")
-
-    fig, ax = plt.subplots(figsize=(10, 4))
-    for j, name in enumerate(("FL", "FR", "RL", "RR")):
-        ax.plot(t, ts["slip"][:, j], lw=0.7, label=name)
-    ax.set_ylabel("slip ratio (-)")
-    ax.set_xlabel("time (s)")
-    ax.legend(ncol=4)
-    save(fig, "slip")
-
-    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    fx, fz = ts["fx_n"], ts["fz_n"]
-    ax[0].plot(t, fx[:, :2].sum(axis=1), lw=0.8, label="front axle")
-    ax[0].plot(t, fx[:, 2:].sum(axis=1), lw=0.8, label="rear axle")
-    ax[0].plot(t, ts["peak_mu"] * fz[:, :2].sum(axis=1), "k:", lw=0.8, label="front max D Fz")
-    ax[0].plot(t, -ts["peak_mu"] * fz[:, :2].sum(axis=1), "k:", lw=0.8)
-    ax[0].set_ylabel("longitudinal force (N)")
-    ax[0].legend(ncol=3)
-    ax[1].plot(t, fz[:, :2].sum(axis=1), lw=0.8, label="front axle")
-    ax[1].plot(t, fz[:, 2:].sum(axis=1), lw=0.8, label="rear axle")
-    ax[1].set_ylabel("normal load (N)")
-    ax[1].set_xlabel("time (s)")
-    ax[1].legend()
-    save(fig, "tyre_forces")
-
-    fig, ax = plt.subplots(figsize=(10, 3.5))
-    ax.step(t, ts["peak_mu"], where="post", label="peak friction D (truth)")
-    ax.plot(t, ts["mu_front"], lw=0.6, label="front mu used")
-    ax.plot(t, ts["mu_rear"], lw=0.6, label="rear mu used")
-    ax2 = ax.twinx()
-    ax2.step(t, ts["rain_sensor"], where="post", color="grey", lw=0.8, ls="--")
-    ax2.set_yticks(range(len(ts["rain_sensor_states"])), [str(s) for s in ts["rain_sensor_states"]])
-    ax2.set_ylabel("rain/light sensor")
-    ax.set_ylabel("friction (-)")
-    ax.set_xlabel("time (s)")
-    ax.legend(loc="upper right", fontsize="small")
-    save(fig, "surface")
-
-    fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-    ax[0].plot(t, ts["power_w"] / 1e3, lw=0.8, label="without regeneration")
-    ax[0].plot(t, ts["power_regen_w"] / 1e3, lw=0.8, label="with regeneration")
-    ax[0].set_ylabel("power (kW)")
-    ax[0].legend()
-    ax[1].plot(t, ts["energy_j"] / 3.6e6, lw=1, label="without regeneration")
-    ax[1].plot(t, ts["energy_regen_j"] / 3.6e6, lw=1, label="with regeneration")
-    ax[1].set_ylabel("energy (kWh)")
-    ax[1].set_xlabel("time (s)")
-    ax[1].legend()
-    save(fig, "power")
-
-    if "est_peak_mu" in ts:
-        # With an ECU in the loop: what it published, against the bench's truth.
-        fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-        d, sd = ts["est_peak_mu"], ts["est_peak_mu_std"]
-        ax[0].step(t, ts["peak_mu"], where="post", color="k", lw=1, label="D (truth)")
-        ax[0].plot(t, d, lw=0.8, label="D estimate")
-        ax[0].fill_between(t, d - 2 * sd, d + 2 * sd, alpha=0.25, label="+- 2 std")
-        ax[0].set_ylabel("peak friction D (-)")
-        ax[0].legend(loc="upper right", fontsize="small")
-        for row, axle in ((1, "front"), (2, "rear")):
-            ax[row].plot(t, ts[f"mu_{axle}"], color="k", lw=0.8, label=f"{axle} mu (truth)")
-            ax[row].plot(t, ts[f"est_mu_{axle}"], lw=0.6, label=f"{axle} mu estimate")
-            ax[row].set_ylabel(f"{axle} friction (-)")
-            ax[row].legend(loc="upper right", fontsize="small")
-        ax[2].set_xlabel("time (s)")
-        save(fig, "estimate")
-    return paths
+def report_from_dir(run_dir: Path, plots: bool = True) -> list[Path]:
+    """Rebuild the report and figures of an existing run folder (``tval-bench report``)."""
+    summary = read_summary(run_dir)
+    ts = read_timeseries(run_dir)
+    baselines = {
+        name: (read_timeseries(path), read_summary(path))
+        for name, path in baseline_dirs(run_dir).items()
+    }
+    return write_report(run_dir, ts, summary, baselines, plots)

@@ -35,6 +35,7 @@ from sim_bench.sensors import NS_PER_S, SensorModel
 from sim_bench.surfaces import RAIN_SENSOR_STATES
 from tval_ecu.can.dbc import CanDatabase, load_database
 from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.messages import Mode
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -187,6 +188,17 @@ def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -
         rec["ecu_req_active"][k] = st.req_active
 
 
+def _progress_text(t_s: float, mode: int | None) -> str:
+    """The progress bar's suffix: simulated time and the ECU's mode."""
+    if mode is None:
+        return f"t={t_s:.1f} s"
+    try:
+        name = Mode(mode).name
+    except ValueError:
+        name = f"mode {mode}"
+    return f"t={t_s:.1f} s, ECU {name}"
+
+
 def _simulate(
     scenario: Scenario,
     substep_ns: int,
@@ -322,6 +334,8 @@ def _simulate(
                 rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
                 if k % 256 == 0:
                     bar.update(min(256, n - k))
+                    if progress:
+                        bar.set_postfix_str(_progress_text(t_end_s, ecu_mode[k] if link else None))
                 completed = k + 1
         except KeyboardInterrupt:
             # Ctrl-C without a stop event: stop here; the with-block still closes the bus

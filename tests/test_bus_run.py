@@ -21,6 +21,7 @@ from sim_bench.bus_link import BusOptions
 from sim_bench.buslog import FrameLog, LogFormatError
 from sim_bench.cli import main as bench_main
 from sim_bench.faults import DropWindow
+from sim_bench.figures import BENCH_FIGURES, ECU_FIGURES
 from sim_bench.nodes import BenchSetupError
 from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
@@ -375,7 +376,7 @@ def test_a_run_with_an_ecu_plots_its_estimates(tmp_path):
     out = tmp_path / "plots"
     args = ["run", "--scenario", "short-dry", "--out", str(out), "--duration", "2"]
     assert bench_main([*args, "--particles", "300", "--quiet"]) == 0
-    for name in ("speed", "surface", "power", "estimate"):
+    for name in (*BENCH_FIGURES, *ECU_FIGURES):
         assert (out / f"{name}.png").stat().st_size > 10_000, name
     with np.load(out / "timeseries.npz") as ts:
         valid = np.isfinite(ts["est_peak_mu"])

@@ -1,8 +1,13 @@
-"""Report helpers: the run comparison (`tval-bench compare`)."""
+"""The report of a run (`report.md`, the figures, `tval-bench report`) and the run
+comparison (`tval-bench compare`)."""
 
 import json
 
+import matplotlib.image
+
 from sim_bench.cli import main as bench_main
+from sim_bench.figures import BENCH_FIGURES, ECU_FIGURES
+from sim_bench.report_md import fmt
 
 
 def summary(power, d_errors=None):
@@ -62,3 +67,99 @@ def test_compare_refuses_missing_and_foreign_summaries(tmp_path, capsys):
     other = write(tmp_path / "other", {"name": "x"})
     assert bench_main(["compare", good, other]) == 2
     assert "not the summary of a tval-bench run" in capsys.readouterr().err
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def table_rows(markdown, heading):
+    """The body rows of the first table under ``## heading``, as lists of cells."""
+    lines = markdown.splitlines()
+    start = lines.index(f"## {heading}")
+    rows = []
+    for line in lines[start + 1 :]:
+        if line.startswith("## "):
+            break
+        if line.startswith("| ") and not line.startswith("| ---"):
+            rows.append([c.strip() for c in line.strip("|").split(" | ")])
+    return rows[1:]  # without the header
+
+
+def test_report_of_a_short_run_with_baselines_matches_its_summary(tmp_path):
+    out = tmp_path / "run"
+    args = ["run", "--scenario", "short-mixed", "--duration", "4", "--particles", "1000"]
+    assert bench_main([*args, "--baselines", "--out", str(out), "--quiet"]) == 0
+    for name in (*BENCH_FIGURES, *ECU_FIGURES):
+        data = (out / f"{name}.png").read_bytes()
+        assert data.startswith(PNG_SIGNATURE), name
+        width, height = int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+        assert width >= 800 and height >= 300, name
+        image = matplotlib.image.imread(out / f"{name}.png")  # decodes: a valid PNG
+        assert image.shape[:2] == (height, width)
+    for policy in ("passive", "always_on"):
+        assert (out / "baselines" / policy / "report.md").is_file()
+    summary = json.loads((out / "summary.json").read_text())
+    table = summary["comparison"]
+    tval = summary["tval"]
+    report = (out / "report.md").read_text()
+
+    headline = {row[0]: row[2] for row in table_rows(report, "Headline figures against the paper")}
+    for surface, err in tval["d_error_end_abs_max_pct_by_surface"].items():
+        assert headline[f"D error at a learning cycle's end, {surface}, max (%)"] == fmt(err)
+    key = "w1 = 1 to D within 5 %, median over cycles (s)"
+    assert headline[key] == fmt(tval["identified_after_full_median_s"])
+    key = "std of the maximum rear force: reduction, smallest over cycles (%)"
+    assert headline[key] == fmt(tval["fmax_rear_std_reduction_min_pct"])
+    acc = tval["accel_error_active_m_s2"]
+    key = "acceleration error while TVAL acts, peak / RMS (m/s^2)"
+    assert headline[key] == f"{fmt(acc['peak'])} / {fmt(acc['rms'])}"
+    assert headline["stability inhibitions (spans)"] == str(len(tval["stability_inhibitions"]))
+
+    power = {row[0]: row[2] for row in table_rows(report, "Mean power (paper Table power)")}
+    assert power["TVAL"] == fmt(table["regulated"]["mean_power_kw"])
+    assert power["TV (torque vectoring always on)"] == fmt(table["always_on"]["mean_power_kw"])
+    assert power["driver only"] == fmt(table["passive"]["mean_power_kw"])
+    assert power["driver with regenerative braking"] == fmt(table["passive"]["mean_power_regen_kw"])
+    key = "reduction of mean power against TV always on (%)"
+    assert power[key] == fmt(table["regulated"]["power_reduction_vs_always_on_pct"])
+
+    three = {
+        row[0]: row[1:]
+        for row in table_rows(
+            report, "TVAL against the passive filter and torque vectoring always on"
+        )
+    }
+    policies = ("regulated", "passive", "always_on")
+    assert three["mean power (kW)"] == [fmt(table[p]["mean_power_kw"]) for p in policies]
+    assert three["energy (kWh)"] == [fmt(table[p]["energy_kwh"], 3) for p in policies]
+    for surface in tval["d_error_after_change_abs_max_pct_by_surface"]:
+        row = three[f"D error 2.5 s after a change to {surface}, max (%)"]
+        expected = [
+            fmt(table[p]["d_error_after_change_abs_max_pct_by_surface"].get(surface))
+            for p in policies
+        ]
+        assert row == expected
+
+    cycles = table_rows(report, "Learning cycles")
+    assert len(cycles) == len(tval["cycles"]) >= 1
+    for row, cycle in zip(cycles, tval["cycles"], strict=True):
+        assert row[0] == fmt(cycle["t_start_s"]) and row[3] == cycle["surface"]
+        assert row[6] == fmt(cycle["d_error_end_pct"])
+    assert f"seed {summary['seed']}" in report and '"n_particles": 1000' in report
+
+    # `tval-bench report DIR` rebuilds the same report from the files alone.
+    first = report
+    (out / "report.md").unlink()
+    assert bench_main(["report", str(out), "--no-plots"]) == 0
+    assert (out / "report.md").read_text() == first.replace(
+        first[first.index("## Figures") : first.index("## Configuration")], ""
+    )
+
+
+def test_report_refuses_a_folder_without_a_run(tmp_path, capsys):
+    assert bench_main(["report", str(tmp_path)]) == 2
+    assert "summary.json not found" in capsys.readouterr().err
+    write(tmp_path / "run", summary(1.0))
+    (tmp_path / "run" / "timeseries.npz").write_bytes(b"not an npz")
+    assert bench_main(["report", str(tmp_path / "run")]) == 2
+    assert "not a readable time-series file" in capsys.readouterr().err

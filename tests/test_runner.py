@@ -6,6 +6,7 @@ import pytest
 
 from sim_bench.cli import main as bench_main
 from sim_bench.energy import cumulative_energy_j, total_power_w
+from sim_bench.figures import BENCH_FIGURES
 from sim_bench.runner import run_offline
 from sim_bench.scenario import load_scenario
 from tval_ecu.core.allocation import driver_wheel_torques
@@ -127,8 +128,10 @@ def test_cli_run_writes_the_documented_files(tmp_path, capsys):
         ):
             assert ts[key].shape == (n,), key
         assert ts["slip"].shape == (n, 4) and ts["rain_sensor"].shape == (n,)
-    for name in ("speed", "acceleration", "slip", "tyre_forces", "surface", "power"):
+    for name in BENCH_FIGURES:
         assert (out / f"{name}.png").stat().st_size > 10_000
+    assert not (out / "paramd.png").exists()  # no ECU, no estimate figures
+    assert "No ECU was in the loop" in (out / "report.md").read_text()
     assert "short-dry" in capsys.readouterr().out
 
 
