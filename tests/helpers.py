@@ -1,11 +1,49 @@
-"""Test helpers: drive the plant directly."""
+"""Test helpers: drive the plant directly; feed an ECU on a virtual bus."""
 
 from __future__ import annotations
 
+import can
 import numpy as np
 
 from sim_bench.plant import PlantState, VehiclePlant
+from tval_ecu.can import frames
+from tval_ecu.can.dbc import SignalValue, load_database
+from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.tyre import MagicFormula
+
+DB = load_database()
+#: The ECU's base period (ns).
+P = 10_000_000
+
+
+def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
+    """Send the ECU's inputs of cycle ``k`` (20 m/s, a 0.5 m/s^2 request, rain)."""
+
+    def tx(name: str, signals: dict[str, SignalValue]) -> None:
+        data = DB[name].encode(signals, counters.get(name, 0))
+        counters[name] = (counters.get(name, 0) + 1) % 16
+        bus.send(
+            can.Message(
+                timestamp=k * P / 1e9,
+                arbitration_id=DB[name].spec.frame_id,
+                is_extended_id=False,
+                data=data,
+            )
+        )
+
+    tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((20.0, 20.0, 20.0, 20.0))))
+    tx("DRIVER_DEMAND", frames.driver_demand_signals(DriverDemand(0.5, True, False, True, 12.0)))
+    if k % 10 == 0:
+        tx("GNSS_SPEED", frames.gnss_signals(GnssSpeed(6.6, True)))
+        tx("RAIN_LIGHT", frames.rain_light_signals(RainLight("rain", 60.0)))
+
+
+def received(bus: can.BusABC) -> list[can.Message]:
+    """Every frame waiting on ``bus``, without blocking."""
+    out = []
+    while (m := bus.recv(timeout=0.0)) is not None:
+        out.append(m)
+    return out
 
 
 def brake_holding_slip(

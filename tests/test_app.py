@@ -1,55 +1,13 @@
 """The ECU cycle around the step: what it sends and when, and how it survives faults."""
 
 import can
-import pytest
 
-from tval_ecu.can import frames
-from tval_ecu.can.dbc import load_database
+from tests.helpers import DB, P, received, send_inputs
 from tval_ecu.config import default_config, with_particles
-from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import SimulatedClock
-
-DB = load_database()
-P = 10_000_000
-
-
-@pytest.fixture
-def buses():
-    ecu = can.Bus(interface="virtual", channel="app-test", preserve_timestamps=True)
-    bench = can.Bus(interface="virtual", channel="app-test", preserve_timestamps=True)
-    yield ecu, bench
-    ecu.shutdown()
-    bench.shutdown()
-
-
-def send_inputs(bus, k, counters):
-    def tx(name, signals):
-        data = DB[name].encode(signals, counters.get(name, 0))
-        counters[name] = (counters.get(name, 0) + 1) % 16
-        bus.send(
-            can.Message(
-                timestamp=k * P / 1e9,
-                arbitration_id=DB[name].spec.frame_id,
-                is_extended_id=False,
-                data=data,
-            )
-        )
-
-    tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((20.0, 20.0, 20.0, 20.0))))
-    tx("DRIVER_DEMAND", frames.driver_demand_signals(DriverDemand(0.5, True, False, True, 12.0)))
-    if k % 10 == 0:
-        tx("GNSS_SPEED", frames.gnss_signals(GnssSpeed(6.6, True)))
-        tx("RAIN_LIGHT", frames.rain_light_signals(RainLight("rain", 60.0)))
-
-
-def received(bus):
-    out = []
-    while (m := bus.recv(timeout=0.0)) is not None:
-        out.append(m)
-    return out
 
 
 def test_messages_go_out_at_their_dbc_cycle_times(buses):
@@ -111,56 +69,3 @@ def test_a_flood_is_taken_in_bounded_slices(buses):
     app.cycle(3 * P)
     assert app.counters.frames_received == 200
     assert app.monitor.unknown_frames == 200
-
-
-class SteppingClock(SimulatedClock):
-    """Each reading of the clock moves it on by 1.234 ms: every cycle then 'takes' that."""
-
-    def now_ns(self) -> int:
-        self.advance_ns(1_234_000)
-        return super().now_ns()
-
-
-def test_overruns_and_step_time_reach_status_and_diag(buses):
-    ecu_bus, bench = buses
-    app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
-    counters: dict[str, int] = {}
-    for k in range(10):
-        send_inputs(bench, k, counters)
-        app.cycle(k * P)
-    received(bench)
-    app.note_overrun(3)
-    send_inputs(bench, 10, counters)
-    app.cycle(10 * P)
-    sent = {m.arbitration_id: m for m in received(bench)}
-    status = frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
-    diag = frames.diag_from(DB["TVAL_DIAG"].decode(sent[0x104].data)[0])
-    assert status.fault_overrun
-    assert diag.overrun_count == 3 and diag.step_time_us == 1234 and diag.ess is None
-    send_inputs(bench, 11, counters)
-    app.cycle(11 * P)
-    sent = {m.arbitration_id: m for m in received(bench)}
-    assert not frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0]).fault_overrun
-
-
-def test_three_overruns_in_a_row_keep_the_fault_set_until_the_recovery(buses):
-    ecu_bus, bench = buses
-    app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
-    counters: dict[str, int] = {}
-
-    def cycle(k):
-        send_inputs(bench, k, counters)
-        app.cycle(k * P)
-        sent = {m.arbitration_id: m for m in received(bench)}
-        return frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
-
-    for k in range(10):
-        cycle(k)
-    for k in range(10, 13):  # the scheduler reports an overrun before each of 3 cycles
-        app.note_overrun(k - 9)
-        assert cycle(k).fault_overrun
-    assert app.state.degraded
-    recover = app.config.step.overrun_recover_cycles
-    for k in range(13, 13 + recover - 1):
-        assert cycle(k).fault_overrun  # degraded: still flagged
-    assert not cycle(13 + recover - 1).fault_overrun and not app.state.degraded

@@ -2,7 +2,8 @@
 
 ``tval-ecu --interface socketcan --channel vcan0`` runs the ECU in real time on the
 wall clock until Ctrl-C, SIGTERM or ``--duration``; ``tval-ecu params`` prints the vehicle
-data it would use. Exit codes: 0 done, 2 bad configuration or DBC, 3 bus not available.
+data it would use; ``tval-ecu timing`` times the real cycle per stage on a recorded trace.
+Exit codes: 0 done, 2 bad configuration, DBC or trace, 3 bus not available.
 """
 
 from __future__ import annotations
@@ -19,11 +20,27 @@ from types import FrameType
 
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.config import EcuConfigError, load_config, parse_policy, with_particles, with_policy
+from tval_ecu.config import (
+    EcuConfigError,
+    load_config,
+    parse_policy,
+    with_particles,
+    with_policy,
+    with_rate,
+)
 from tval_ecu.core.controller.tval import POLICY_NAMES
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.runtime.app import EcuSetupError
 from tval_ecu.runtime.realtime import run_ecu_realtime
+from tval_ecu.runtime.timing import (
+    DEFAULT_WARMUP,
+    TimingError,
+    builtin_trace_path,
+    format_report,
+    read_inputs,
+    run_timing,
+    timing_report,
+)
 from tval_ecu.vehicle import VehicleConfigError, load_vehicle
 
 NS_PER_S = 1_000_000_000
@@ -69,7 +86,64 @@ def _parser() -> argparse.ArgumentParser:
     params.add_argument(
         "--vehicle", type=Path, default=None, help="vehicle TOML (default: built-in sedan)"
     )
+    timing = sub.add_parser(
+        "timing",
+        help="time the real ECU cycle per stage on recorded inputs (median, p99, p99.9, max)",
+    )
+    timing.add_argument(
+        "--particles",
+        dest="timing_particles",
+        type=int,
+        default=None,
+        help="particles of the estimator (default: the config's, 10000)",
+    )
+    timing.add_argument(
+        "--rate-hz", type=float, default=None, help="cycle rate (default: the config's, 100)"
+    )
+    timing.add_argument(
+        "--trace",
+        type=Path,
+        default=None,
+        help="CAN log whose ECU inputs drive the cycle (default: built-in eudc-mixed, 100 s)",
+    )
+    timing.add_argument(
+        "--cycles", type=int, default=None, help="cycles measured (default: the whole trace)"
+    )
+    timing.add_argument(
+        "--warmup", type=int, default=DEFAULT_WARMUP, help="cycles run first, not measured"
+    )
+    timing.add_argument(
+        "--realtime",
+        action="store_true",
+        help="run on the fixed-rate scheduler and the wall clock; report the start jitter",
+    )
+    timing.add_argument("--json", type=Path, default=None, help="also write the report here")
     return parser
+
+
+def _timing(args: argparse.Namespace) -> int:
+    particles = args.timing_particles if args.timing_particles is not None else args.particles
+    try:
+        if args.cycles is not None and args.cycles < 1:
+            raise TimingError(f"--cycles {args.cycles} must be >= 1")
+        if args.warmup < 0:
+            raise TimingError(f"--warmup {args.warmup} must be >= 0")
+        config = with_rate(with_particles(load_config(args.config), particles), args.rate_hz)
+        if args.tval_policy is not None:
+            config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
+        db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
+        trace = args.trace if args.trace is not None else builtin_trace_path()
+        frames = read_inputs(trace, db)
+        result = run_timing(db, config, frames, args.cycles, args.warmup, args.realtime)
+    except (EcuConfigError, DbcError, TimingError, EcuSetupError) as exc:
+        print(f"tval-ecu: error: {exc}", file=sys.stderr)
+        return 2
+    report = timing_report(result)
+    report["trace"] = str(trace)
+    print(format_report(report))
+    if args.json is not None:
+        args.json.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
+    return 0
 
 
 def _params(vehicle_path: Path | None) -> int:
@@ -98,6 +172,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "params":
         return _params(args.vehicle)
+    if args.command == "timing":
+        return _timing(args)
     if args.duration is not None and not args.duration > 0:
         print("tval-ecu: error: --duration must be > 0", file=sys.stderr)
         return 2

@@ -56,6 +56,7 @@ from tval_ecu.tomlfile import read_toml
 from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 
 NS_PER_MS = 1_000_000
+NS_PER_S = 1_000_000_000
 
 
 class EcuConfigError(ValueError):
@@ -226,6 +227,26 @@ def with_particles(config: EcuConfig, n_particles: int | None) -> EcuConfig:
     except ValueError as exc:
         raise EcuConfigError(f"--particles {n_particles}: {exc}") from exc
     return dataclasses.replace(config, step=dataclasses.replace(config.step, estimator=estimator))
+
+
+def with_rate(config: EcuConfig, rate_hz: float | None) -> EcuConfig:
+    """``config`` with another cycle rate (``--rate-hz``); unchanged for None.
+
+    The period must be a whole number of nanoseconds; whether the DBC's cycle times fit
+    it is checked where the ECU starts (:class:`~tval_ecu.runtime.app.EcuApp`).
+    """
+    if rate_hz is None:
+        return config
+    if not (isinstance(rate_hz, int | float) and math.isfinite(rate_hz) and rate_hz > 0):
+        raise EcuConfigError(f"--rate-hz {rate_hz!r} must be a positive number")
+    period_ns = round(NS_PER_S / rate_hz)
+    if period_ns <= 0 or abs(period_ns * rate_hz - NS_PER_S) > 1e-3:
+        raise EcuConfigError(f"--rate-hz {rate_hz:g}: 1/rate is not a whole number of ns")
+    try:
+        step = dataclasses.replace(config.step, period_ns=period_ns)
+    except ValueError as exc:
+        raise EcuConfigError(f"--rate-hz {rate_hz:g}: {exc}") from exc
+    return dataclasses.replace(config, step=step)
 
 
 def parse_policy(value: object, where: str) -> TvalPolicy:

@@ -44,6 +44,7 @@ the motor's torque rate (``max_torque_rate_nm_s``) per cycle before it leaves.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -455,7 +456,12 @@ def _tval_mode(mode: Mode, decision: TvalDecision | None, policy: TvalPolicy) ->
     return Mode.DRIVER_ONLY
 
 
-def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[EcuOutputs, EcuState]:
+def ecu_step(
+    inputs: EcuInputs,
+    state: EcuState,
+    params: EcuParams,
+    probe: Callable[[], None] | None = None,
+) -> tuple[EcuOutputs, EcuState]:
     """One ECU cycle: estimator, TVAL controller, arbitration, status, estimates.
 
     Parameters
@@ -467,6 +473,9 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
         without a filter runs the arbiter alone, driver only).
     params
         Step parameters.
+    probe
+        Called after the estimator and again after the controller, so that a caller at
+        the edge can time the stages (``tval-ecu timing``); it must not touch the state.
 
     Returns
     -------
@@ -477,9 +486,13 @@ def ecu_step(inputs: EcuInputs, state: EcuState, params: EcuParams) -> tuple[Ecu
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
     est = _run_estimator(inputs, state, params, sensors_ok)
+    if probe is not None:
+        probe()
     h = inputs.health
     overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
     decision, tval_state = _controller(inputs, est, state, params, sensors_ok, target, degraded)
+    if probe is not None:
+        probe()
     torques, new_state = arbitrate(
         inputs.t_ns, _blended(target, decision), sensors_ok, state, params
     )

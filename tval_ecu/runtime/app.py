@@ -26,6 +26,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import can
+import numpy as np
+import numpy.typing as npt
 
 from tval_ecu.can import frames
 from tval_ecu.can.bus import drain, feed
@@ -48,6 +50,53 @@ _TX: tuple[tuple[str, Callable[[EcuOutputs], dict[str, SignalValue]]], ...] = (
     ("TVAL_DIAG_EST", lambda o: frames.diag_est_signals(o.diag_est)),
     ("TVAL_LEARNING", lambda o: frames.learning_signals(o.learning)),
 )
+
+
+#: Stages of a cycle, in order, as ``tval-ecu timing`` reports them.
+STAGES = (
+    "drain",
+    "decode_monitor",
+    "estimator",
+    "controller",
+    "arbitration",
+    "encode",
+    "send",
+)
+
+
+class StageStamps:
+    """Wall-clock stamps (``perf_counter_ns``) of each cycle's stage boundaries.
+
+    Row ``k`` holds ``len(STAGES) + 1`` stamps of the ``k``-th cycle recorded; the stage
+    times are their differences. Preallocated: recording allocates nothing per cycle.
+    When the cycles outnumber ``capacity`` the last row is overwritten.
+    """
+
+    def __init__(self, capacity: int) -> None:
+        self.stamps = np.zeros((max(1, capacity), len(STAGES) + 1), dtype=np.int64)
+        self.count = 0
+        self._col = 0
+
+    def mark(self) -> None:
+        """Stamp the next boundary of the current cycle (called by the step's probe)."""
+        self.stamps[min(self.count, len(self.stamps) - 1), self._col] = time.perf_counter_ns()
+        self._col += 1
+
+    def set(self, col: int, t_ns: int) -> None:
+        """Record boundary ``col`` of the current cycle as ``t_ns``."""
+        self.stamps[min(self.count, len(self.stamps) - 1), col] = t_ns
+        self._col = col + 1
+
+    def end_cycle(self) -> None:
+        """Close the current cycle's row."""
+        self.count += 1
+        self._col = 0
+
+    def stage_ns(self) -> npt.NDArray[np.int64]:
+        """(cycles, stages) durations of the recorded cycles."""
+        rows = self.stamps[: min(self.count, len(self.stamps))]
+        result: npt.NDArray[np.int64] = np.diff(rows, axis=1)
+        return result
 
 
 class EcuSetupError(ValueError):
@@ -123,6 +172,8 @@ class EcuApp:
         self.overrun_count = 0
         self._overrun_last = False
         self._step_time_us = 0
+        #: Set to record every cycle's stage boundaries (``tval-ecu timing``).
+        self.stage_stamps: StageStamps | None = None
 
     def note_overrun(self, total: int) -> None:
         """Tell the app that the scheduler counted an overrun (``total`` so far)."""
@@ -165,8 +216,15 @@ class EcuApp:
             ),
         )
         w1 = time.perf_counter_ns()
+        stamps = self.stage_stamps
+        if stamps is not None:
+            stamps.set(0, w0)
+            stamps.set(1, wd)
+            stamps.set(2, w1)
         try:
-            outputs, self.state = ecu_step(inputs, self.state, self.config.step)
+            outputs, self.state = ecu_step(
+                inputs, self.state, self.config.step, None if stamps is None else stamps.mark
+            )
         except Exception:
             # A fault inside the step must not stop the ECU, and nothing computed by a
             # failed step may go out: this cycle sends no frame (the motor controller
@@ -183,6 +241,14 @@ class EcuApp:
             except can.CanError:
                 c.send_errors += 1
         w4 = time.perf_counter_ns()
+        if stamps is not None:
+            if outputs is None:  # the step raised: its whole time counts as the estimator
+                stamps.set(3, w2)
+                stamps.set(4, w2)
+            stamps.set(5, w2)
+            stamps.set(6, w3)
+            stamps.set(7, w4)
+            stamps.end_cycle()
         c.codec_wall_ns += (w1 - wd) + (w3 - w2)
         c.bus_io_wall_ns += (wd - w0) + (w4 - w3)
         c.step_wall_ns += w2 - w1

@@ -1,0 +1,266 @@
+"""``tval-ecu timing``: the real ECU cycle on recorded inputs, timed per stage.
+
+The ECU's input frames of a trace (any python-can log format; by default
+:data:`BUILTIN_TRACE`, the first 100 s of ``eudc-mixed`` with three surface changes and
+four active-learning cycles) are fed through a python-can virtual bus into an
+:class:`~tval_ecu.runtime.app.EcuApp`, cycle by cycle in the trace's own time: before
+cycle ``t`` every input frame stamped at or before ``t``. As the app is deterministic and
+fed what the bench fed it, it re-runs the recorded drive (estimator resets, resampling,
+DCEE and regulation) and the sample holds those steps. Each cycle's stage boundaries are
+stamped with ``perf_counter_ns`` (:class:`~tval_ecu.runtime.app.StageStamps`):
+
+``drain``, ``decode_monitor``, ``estimator``, ``controller`` (DCEE and regulation),
+``arbitration`` (the arbiter, status and estimate messages), ``encode``, ``send``.
+
+By default the cycles run back to back (the CPU time each one needs). With ``realtime``
+they run on the fixed-rate scheduler and the wall clock, and the start lateness of every
+cycle against its deadline is reported as the scheduler's jitter. The first ``warmup``
+cycles are excluded. The garbage collector is frozen and disabled, as in the real-time
+runner. Peak RSS is the process's (``getrusage``), so it includes Python and numpy.
+"""
+
+from __future__ import annotations
+
+import gc
+import itertools
+import resource
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from tval_ecu.can.bus import drain
+from tval_ecu.can.dbc import CanDatabase
+from tval_ecu.config import EcuConfig
+from tval_ecu.runtime.app import ECU_NODE, STAGES, EcuApp, StageStamps
+from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
+from tval_ecu.runtime.scheduler import run_fixed_rate
+
+#: The built-in trace: ECU input frames of eudc-mixed (seed 1), 0-100 s.
+BUILTIN_TRACE = "timing_eudc_mixed_100s.log.gz"
+#: Cycles excluded at the start (first filter steps, first calls into numpy).
+DEFAULT_WARMUP = 200
+
+
+class TimingError(ValueError):
+    """A trace that cannot be used for timing (unreadable, empty, no ECU inputs)."""
+
+
+def builtin_trace_path() -> Path:
+    """Path of :data:`BUILTIN_TRACE` inside the installed package."""
+    return Path(str(resources.files("tval_ecu") / "data" / BUILTIN_TRACE))
+
+
+def read_inputs(path: Path, db: CanDatabase) -> list[can.Message]:
+    """The ECU's input frames of a trace, in time order (clear errors otherwise)."""
+    ecu_in = db.ids_received_by(ECU_NODE)
+    try:
+        with can.LogReader(str(path)) as reader:
+            frames = [m for m in reader if m.arbitration_id in ecu_in and not m.is_error_frame]
+    except FileNotFoundError as exc:
+        raise TimingError(f"trace {path} not found") from exc
+    except (OSError, ValueError, EOFError) as exc:
+        raise TimingError(f"trace {path} is not a readable CAN log: {exc}") from exc
+    if not frames:
+        raise TimingError(f"trace {path} holds no ECU input frame")
+    stamps = [m.timestamp for m in frames]
+    if any(b < a for a, b in itertools.pairwise(stamps)):
+        raise TimingError(f"trace {path}: timestamps go backwards (sort it first)")
+    return frames
+
+
+@dataclass(frozen=True, slots=True)
+class TimingResult:
+    """Per-stage durations (ns) of the measured cycles, and what the run saw."""
+
+    period_ns: int
+    particles: int
+    stage_ns: npt.NDArray[np.int64]  # (cycles, stages)
+    lateness_ns: npt.NDArray[np.int64] | None  # realtime only: start minus deadline
+    rss_mb: float
+    overruns: int
+    active_cycles: int
+    resamples: int
+
+    @property
+    def total_ns(self) -> npt.NDArray[np.int64]:
+        """Whole-cycle duration of each measured cycle."""
+        result: npt.NDArray[np.int64] = self.stage_ns.sum(axis=1)
+        return result
+
+
+def percentiles_us(x_ns: npt.NDArray[np.int64]) -> dict[str, float]:
+    """Median, p99, p99.9 and max of durations in ns, as microseconds."""
+    if x_ns.size == 0:
+        raise TimingError("no cycle measured (more warm-up cycles than the trace has?)")
+    p50, p99, p999 = np.percentile(x_ns, (50.0, 99.0, 99.9)) / 1e3
+    return {
+        "p50_us": float(p50),
+        "p99_us": float(p99),
+        "p999_us": float(p999),
+        "max_us": float(np.max(x_ns)) / 1e3,
+    }
+
+
+def run_timing(
+    db: CanDatabase,
+    config: EcuConfig,
+    frames: list[can.Message],
+    cycles: int | None = None,
+    warmup: int = DEFAULT_WARMUP,
+    realtime: bool = False,
+) -> TimingResult:
+    """Run the ECU on the trace's inputs and stamp every cycle (module docstring).
+
+    Parameters
+    ----------
+    db, config
+        The DBC and the ECU configuration.
+    frames
+        ECU input frames in time order (:func:`read_inputs`).
+    cycles
+        Cycles measured after the warm-up (default: as many as the trace covers).
+    warmup
+        Cycles run first and not measured.
+    realtime
+        Run on the scheduler and the wall clock and measure the start lateness.
+    """
+    period = config.period_ns
+    start_ns = round(frames[0].timestamp * 1e9)
+    end_ns = round(frames[-1].timestamp * 1e9)
+    available = (end_ns - start_ns) // period + 1
+    total = available if cycles is None else min(available, warmup + cycles)
+    if total <= warmup:
+        raise TimingError(
+            f"the trace covers {available} cycles of {period / 1e6:g} ms: not more than the "
+            f"{warmup} warm-up cycles"
+        )
+    feeder = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
+    ecu_bus = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
+    sim_clock = SimulatedClock(start_ns)
+    wall = MonotonicClock()
+    try:
+        app = EcuApp(db, config, ecu_bus, sim_clock)
+    except Exception:
+        feeder.shutdown()
+        ecu_bus.shutdown()
+        raise
+    stamps = StageStamps(total - warmup)
+    lateness = np.zeros(total, dtype=np.int64)
+    active = 0
+    k = 0  # frames fed
+    n = 0  # cycles run
+
+    def one_cycle(deadline_ns: int) -> None:
+        nonlocal k, n, active
+        t = start_ns + n * period
+        while k < len(frames) and round(frames[k].timestamp * 1e9) <= t:
+            feeder.send(frames[k])
+            k += 1
+        if realtime:
+            lateness[n] = wall.now_ns() - deadline_ns
+        if n == warmup:
+            app.stage_stamps = stamps
+        sim_clock.set_ns(t)
+        out = app.cycle(t)
+        if out is not None and out.status.blend_weight > 0.0 and n >= warmup:
+            active += 1
+        drain(feeder, 1_000_000)  # the ECU's own frames: not needed, not kept
+        n += 1
+
+    overruns = 0
+    try:
+        if realtime:
+            loop = run_fixed_rate(
+                wall,
+                period,
+                one_cycle,
+                lambda: n >= total,
+                gc_slack_ns=config.gc_slack_ns,
+                on_overrun=lambda s: app.note_overrun(s.overruns),
+            )
+            overruns = loop.overruns
+        else:
+            gc_was_enabled = gc.isenabled()
+            gc.collect()
+            gc.freeze()
+            gc.disable()
+            try:
+                while n < total:
+                    one_cycle(0)
+            finally:
+                gc.unfreeze()
+                if gc_was_enabled:
+                    gc.enable()
+    finally:
+        feeder.shutdown()
+        ecu_bus.shutdown()
+    pf = app.state.filter
+    return TimingResult(
+        period_ns=period,
+        particles=config.step.estimator.n_particles,
+        stage_ns=stamps.stage_ns(),
+        lateness_ns=lateness[warmup:] if realtime else None,
+        rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        overruns=overruns,
+        active_cycles=active,
+        resamples=pf.counters.resamples if pf is not None else 0,
+    )
+
+
+def timing_report(result: TimingResult) -> dict[str, Any]:
+    """The JSON report of a timing run.
+
+    Keys: ``period_us``, ``particles``, ``cycles``, ``total``, ``stages`` (each timing with
+    ``p50_us``, ``p99_us``, ``p999_us``, ``max_us`` and its shares of the period) and
+    ``rss_mb``; in real-time mode also ``jitter`` and ``overruns``.
+    """
+    period_us = result.period_ns / 1e3
+
+    def entry(x_ns: npt.NDArray[np.int64]) -> dict[str, float]:
+        stats = percentiles_us(x_ns)
+        stats["share_of_period_p50"] = stats["p50_us"] / period_us
+        stats["share_of_period_p999"] = stats["p999_us"] / period_us
+        return stats
+
+    report: dict[str, Any] = {
+        "period_us": period_us,
+        "particles": result.particles,
+        "cycles": int(result.stage_ns.shape[0]),
+        "total": entry(result.total_ns),
+        "stages": {name: entry(result.stage_ns[:, i]) for i, name in enumerate(STAGES)},
+        "rss_mb": result.rss_mb,
+        "active_learning_cycles": result.active_cycles,
+        "resamples": result.resamples,
+        "mode": "realtime" if result.lateness_ns is not None else "back_to_back",
+    }
+    if result.lateness_ns is not None:
+        report["jitter"] = percentiles_us(np.abs(result.lateness_ns))
+        report["overruns"] = result.overruns
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as a table for a terminal."""
+    lines = [
+        f"{report['cycles']} cycles of {report['period_us']:g} us, {report['particles']} "
+        f"particles ({report['mode']}); {report['active_learning_cycles']} with TVAL acting, "
+        f"{report['resamples']} resamplings in the whole run",
+        f"{'stage':<16}{'p50 us':>10}{'p99 us':>10}{'p99.9 us':>10}{'max us':>10}"
+        f"{'p99.9/period':>14}",
+    ]
+    rows = [*report["stages"].items(), ("total", report["total"])]
+    if "jitter" in report:
+        rows.append(("jitter (start)", {**report["jitter"], "share_of_period_p999": None}))
+    for name, s in rows:
+        share = s.get("share_of_period_p999")
+        lines.append(
+            f"{name:<16}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{s['p999_us']:>10.1f}"
+            f"{s['max_us']:>10.1f}" + ("" if share is None else f"{100 * share:>13.1f}%")
+        )
+    lines.append(f"peak RSS {report['rss_mb']:.1f} MB")
+    return "\n".join(lines)
