@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from sim_bench.buslog import FrameLog
 from sim_bench.driver import DRIVER_PERIOD_NS
-from sim_bench.faults import DroppingBus, DropWindow
+from sim_bench.faults import DroppingBus, DropWindow, FaultConfigError, FaultInjector
 from sim_bench.nodes import BenchSetupError, MotorController, SensorNodes
 from sim_bench.replay import write_side_file
 from sim_bench.scenario import Scenario
@@ -142,6 +142,14 @@ class BusLink:
                     f"of the bench tick {tick_ns} ns"
                 )
         self.mcu = MotorController(db, scenario.vehicle)
+        self.injector: FaultInjector | None = None
+        if scenario.faults:
+            try:
+                self.injector = FaultInjector(scenario.faults, db, scenario.seed)
+            except FaultConfigError as exc:
+                raise BenchSetupError(f"{scenario.source}: {exc}") from None
+            for node in (*self.nodes.nodes, self.mcu.tx):
+                node.injector = self.injector
         self.ecu_config = (
             options.ecu_config
             if options.ecu_config is not None
@@ -244,12 +252,14 @@ class BusLink:
 
     # -- one tick -----------------------------------------------------------------------
 
-    def _send(self, msg: can.Message) -> None:
+    def _send(self, msg: can.Message, t_ns: int, inject: bool = True) -> None:
         assert self._bench_bus is not None
-        if self.options.realtime:
-            msg.timestamp = self._wall.now_ns() / 1e9
-        self._bench_bus.send(msg)
-        self.bench_sent += 1
+        out = [msg] if self.injector is None or not inject else self.injector.route(msg, t_ns)
+        for m in out:
+            if self.options.realtime:
+                m.timestamp = self._wall.now_ns() / 1e9
+            self._bench_bus.send(m)
+            self.bench_sent += 1
 
     def exchange(self, tick: TickInputs) -> TickOutputs:
         """Run one bench tick on the bus (module docstring)."""
@@ -263,26 +273,31 @@ class BusLink:
                 self.bench_overruns += 1
             self._wall.sleep_until_ns(deadline)
         n = self.nodes
+        if self.injector is not None:
+            for msg in self.injector.extra(t):
+                self._send(msg, t, inject=False)
         if tick.wheel_speeds_rad_s is not None:
-            self._send(n.wheel_frame(tick.wheel_speeds_rad_s, t))
+            self._send(n.wheel_frame(tick.wheel_speeds_rad_s, t), t)
         if tick.gnss_speed_m_s is not None:
-            self._send(n.gnss_frame(tick.gnss_speed_m_s, t))
+            self._send(n.gnss_frame(tick.gnss_speed_m_s, t), t)
         if tick.accel_request_m_s2 is not None and n.driver.due(t):
-            self._send(n.driver_frame(tick.accel_request_m_s2, t))
+            self._send(n.driver_frame(tick.accel_request_m_s2, t), t)
         if n.rain_light.due(t):
-            self._send(n.rain_light_frame(tick.rain_state, t))
+            self._send(n.rain_light_frame(tick.rain_state, t), t)
         if self.ecu_app is not None and t % self.ecu_config.period_ns == 0:
             self._ecu_clock.set_ns(t)
             self.ecu_app.cycle(t)
             self.ecu_ticks += 1
         frames, _ = drain(bus, BENCH_MAX_RX_FRAMES)
+        inj = self.injector
         for msg in frames:
             if self._log is not None:
                 self._log.write(msg)
-            self.mcu.on_frame(msg, t)
+            if inj is None or inj.mcu_receives(msg, t):
+                self.mcu.on_frame(msg, t)
         torque = self.mcu.torques(t)
         if self.mcu.tx.due(t):
-            self._send(self.mcu.status_frame(t))
+            self._send(self.mcu.status_frame(t), t)
         est, saf = self.mcu.estimate()
         status = self.mcu.status()
         mode = -1 if status is None else int(status.mode)
@@ -342,4 +357,6 @@ class BusLink:
                 )
         if self._dropper is not None:
             out["frames_dropped_injected"] = dropped
+        if self.injector is not None:
+            out["faults"] = self.injector.summary()
         return out

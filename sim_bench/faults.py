@@ -1,18 +1,392 @@
-"""Fault injection on the bus: frames of a node that never reach the bus.
+"""Fault injection on the bench's bus, declared in scenario files (``[[fault]]``).
 
-:class:`DroppingBus` wraps a node's python-can bus and swallows the frames of given
-messages while a time window is open (the window is checked against the frame's
-timestamp, which in lock-step is the simulated time). Dropped frames are counted; they are
-not sent, so they are not on the bus and not in the log.
+.. code-block:: toml
+
+    [[fault]]
+    kind = "bad_crc"          # one of FAULT_KINDS
+    target = "WHEEL_SPEEDS"   # a message (or "bus" for foreign_flood); some kinds default it
+    start_s = 5.0
+    duration_s = 0.5
+    # parameters of the kind, e.g. rate = 0.5 for drop
+
+Kinds, by where they act (every one only in [start_s, start_s + duration_s)):
+
+- on the values a sensor node encodes (its counter and CRC stay right, as a sensor that
+  misbehaves would send them): ``stuck_value`` (the last values before the start are
+  repeated), ``noise_burst`` (Gaussian noise of ``std`` in the signal's unit, saturated
+  to the DBC range), ``gnss_outage`` (``SPEED_VALID`` = 0), ``wheel_sensor_dead`` (one
+  ``wheel``'s signal SNA), ``rain_flapping`` (the surface state alternates between the
+  truth and ``state`` every ``period_ms``);
+- on the E2E protection: ``stuck_counter`` (the alive counter stays), ``counter_jump``
+  (the counter is offset by ``jump``), ``bad_crc`` (the CRC byte inverted), ``wrong_dlc``
+  (the frame cut or padded to ``dlc`` bytes), ``out_of_range`` (``signal`` set to the raw
+  value ``raw``, by default the largest raw value outside its range that is not SNA,
+  with the CRC recomputed so that only the range check can catch it);
+- on the frames: ``drop`` (a fraction ``rate`` of them, 1 = all), ``delay`` (each sent
+  ``delay_ms`` late, stamped when it is sent); ``foreign_flood`` (``frames_per_tick``
+  frames of the ID ``frame_id``, not in the DBC, every bench tick: the default 40 per
+  10 ms fills a 500 kbit/s bus, about 4,000 frames/s; the virtual bus has no arbitration,
+  so more than that would queue the real inputs behind the flood); ``cmd_loss_at_mcu``
+  (the motor controller does not receive ``TVAL_TORQUE_CMD``: a broken receive path; the
+  frames are still on the bus and in the log).
+
+Random choices (drops, noise) come from a generator seeded by the scenario's seed and the
+fault's index, so a run stays reproducible. :class:`DroppingBus` drops frames of the
+ECU's own messages (tests of the motor controller's timeout).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Final
 
 import can
+import numpy as np
+
+from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
+from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e, read_counter
 
 NS_PER_S = 1_000_000_000
+
+SENSOR_MESSAGES: Final = ("WHEEL_SPEEDS", "GNSS_SPEED", "DRIVER_DEMAND", "RAIN_LIGHT")
+WHEELS: Final = ("FL", "FR", "RL", "RR")
+SURFACE_STATES: Final = ("dry", "rain", "snow")
+
+
+@dataclass(frozen=True, slots=True)
+class _Param:
+    kind: type
+    lo: float | None = None
+    hi: float | None = None
+    default: Any = None
+    choices: tuple[str, ...] = ()
+
+
+#: kind -> (allowed targets, default target or None, parameters).
+FAULT_KINDS: Final[dict[str, tuple[tuple[str, ...], str | None, dict[str, _Param]]]] = {
+    "drop": (SENSOR_MESSAGES, None, {"rate": _Param(float, 0.0, 1.0, 1.0)}),
+    "delay": (SENSOR_MESSAGES, None, {"delay_ms": _Param(float, 1.0, 1000.0, 50.0)}),
+    "stuck_counter": (SENSOR_MESSAGES, None, {}),
+    "counter_jump": (SENSOR_MESSAGES, None, {"jump": _Param(int, 3, COUNTER_MODULO - 1, 5)}),
+    "bad_crc": (SENSOR_MESSAGES, None, {}),
+    "wrong_dlc": (SENSOR_MESSAGES, None, {"dlc": _Param(int, 0, 8, None)}),
+    "out_of_range": (
+        SENSOR_MESSAGES,
+        None,
+        {"signal": _Param(str, default=None), "raw": _Param(int, 0, 2**16 - 1, None)},
+    ),
+    "stuck_value": (SENSOR_MESSAGES, None, {}),
+    "noise_burst": (("WHEEL_SPEEDS", "GNSS_SPEED"), None, {"std": _Param(float, 0.0, 50.0, 2.0)}),
+    "gnss_outage": (("GNSS_SPEED",), "GNSS_SPEED", {}),
+    "wheel_sensor_dead": (
+        ("WHEEL_SPEEDS",),
+        "WHEEL_SPEEDS",
+        {"wheel": _Param(str, default="RL", choices=WHEELS)},
+    ),
+    "rain_flapping": (
+        ("RAIN_LIGHT",),
+        "RAIN_LIGHT",
+        {
+            "period_ms": _Param(float, 100.0, 10_000.0, 200.0),
+            "state": _Param(str, default="snow", choices=SURFACE_STATES),
+        },
+    ),
+    "foreign_flood": (
+        ("bus",),
+        "bus",
+        {
+            "frames_per_tick": _Param(int, 1, 1000, 40),
+            "frame_id": _Param(int, 0, 0x7FF, 0x7E0),
+        },
+    ),
+    "cmd_loss_at_mcu": (("TVAL_TORQUE_CMD",), "TVAL_TORQUE_CMD", {}),
+}
+
+
+class FaultConfigError(ValueError):
+    """A ``[[fault]]`` entry that cannot be run; the message names the key and the range."""
+
+
+@dataclass(frozen=True, slots=True)
+class FaultSpec:
+    """One checked ``[[fault]]`` entry."""
+
+    kind: str
+    target: str
+    start_ns: int
+    end_ns: int
+    params: Mapping[str, Any] = field(default_factory=dict)
+
+    def active(self, t_ns: int) -> bool:
+        """Whether the fault acts at ``t_ns``."""
+        return self.start_ns <= t_ns < self.end_ns
+
+
+def _number(value: object, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise FaultConfigError(f"{where} = {value!r} must be a number")
+    if not math.isfinite(float(value)):
+        raise FaultConfigError(f"{where} = {value!r} must be finite")
+    return float(value)
+
+
+def parse_fault(entry: object, where: str) -> FaultSpec:
+    """Check one ``[[fault]]`` table (module docstring) and build its :class:`FaultSpec`."""
+    if not isinstance(entry, Mapping):
+        raise FaultConfigError(f"{where} must be a table [[fault]]")
+    kind = entry.get("kind")
+    if kind not in FAULT_KINDS:
+        raise FaultConfigError(
+            f"{where}.kind = {kind!r}: allowed kinds are {', '.join(sorted(FAULT_KINDS))}"
+        )
+    targets, default_target, spec = FAULT_KINDS[kind]
+    allowed = ("kind", "target", "start_s", "duration_s", *spec)
+    for key in entry:
+        if key not in allowed:
+            raise FaultConfigError(
+                f"{where}: unknown key {key!r} for kind {kind!r}; allowed: {', '.join(allowed)}"
+            )
+    target = entry.get("target", default_target)
+    if target not in targets:
+        raise FaultConfigError(
+            f"{where}.target = {target!r}: kind {kind!r} acts on {', '.join(targets)}"
+        )
+    for key in ("start_s", "duration_s"):
+        if key not in entry:
+            raise FaultConfigError(f"{where}.{key} is missing (seconds)")
+    start_s = _number(entry["start_s"], f"{where}.start_s")
+    duration_s = _number(entry["duration_s"], f"{where}.duration_s")
+    if start_s < 0.0:
+        raise FaultConfigError(f"{where}.start_s = {start_s} must be >= 0")
+    if duration_s <= 0.0:
+        raise FaultConfigError(f"{where}.duration_s = {duration_s} must be > 0")
+    params: dict[str, Any] = {}
+    for name, p in spec.items():
+        value = entry.get(name, p.default)
+        key = f"{where}.{name}"
+        if value is None:
+            if name == "signal":
+                raise FaultConfigError(f"{key} is missing: the signal to set out of range")
+            params[name] = None
+            continue
+        if p.kind is str:
+            if not isinstance(value, str) or (p.choices and value not in p.choices):
+                choices = f"one of {', '.join(p.choices)}" if p.choices else "a string"
+                raise FaultConfigError(f"{key} = {value!r} must be {choices}")
+        elif p.kind is int:
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise FaultConfigError(f"{key} = {value!r} must be an integer")
+        else:
+            value = _number(value, key)
+        if p.lo is not None and p.hi is not None and not p.lo <= value <= p.hi:
+            raise FaultConfigError(f"{key} = {value!r} must be in [{p.lo}, {p.hi}]")
+        params[name] = value
+    if kind == "drop" and params["rate"] <= 0.0:
+        raise FaultConfigError(f"{where}.rate = 0 drops nothing: give (0, 1]")
+    start_ns = round(start_s * NS_PER_S)
+    return FaultSpec(kind, str(target), start_ns, start_ns + round(duration_s * NS_PER_S), params)
+
+
+def _out_of_range_raw(codec: MessageCodec, signal: str, where: str) -> int:
+    """The largest raw value of ``signal`` outside its range that is not a special value."""
+    spec = next((s for s in codec.spec.data_signals if s.name == signal), None)
+    if spec is None:
+        names = ", ".join(s.name for s in codec.spec.data_signals)
+        raise FaultConfigError(f"{where}.signal = {signal!r} is not in {codec.spec.name} ({names})")
+    for raw in range((1 << spec.length) - 1, -1, -1):
+        if raw in spec.choices:
+            continue
+        signed = raw - (1 << spec.length) if spec.is_signed and raw >> (spec.length - 1) else raw
+        x = spec.offset + spec.scale * signed
+        if not spec.minimum <= x <= spec.maximum:
+            return raw
+    raise FaultConfigError(
+        f"{where}.signal = {signal!r}: every raw value of it is inside its DBC range"
+    )
+
+
+class FaultInjector:
+    """Applies a scenario's faults to the bench's frames (module docstring).
+
+    The bench calls :meth:`signals`, :meth:`counter` and :meth:`payload` while a node
+    encodes a frame, :meth:`route` when it sends one, :meth:`extra` once per tick and
+    :meth:`mcu_receives` for every frame the motor controller would take.
+    """
+
+    def __init__(self, faults: tuple[FaultSpec, ...], db: CanDatabase, seed: int) -> None:
+        self.faults = faults
+        self.affected = [0] * len(faults)
+        self._rngs = [
+            np.random.Generator(np.random.SFC64(np.random.SeedSequence([seed, 0xFA17, i])))
+            for i in range(len(faults))
+        ]
+        self._held_signals: dict[int, dict[str, SignalValue]] = {}
+        self._held_counter: dict[int, int] = {}
+        self._last_signals: dict[str, dict[str, SignalValue]] = {}
+        self._pending: list[tuple[int, can.Message]] = []
+        self._raw: dict[int, int] = {}
+        self._ranges: dict[str, dict[str, tuple[float, float]]] = {}
+        self._ids = {s.name: s.frame_id for s in db.specs}
+        ids = set(self._ids.values())
+        for i, f in enumerate(faults):
+            where = f"fault[{i}] ({f.kind})"
+            if f.target in SENSOR_MESSAGES or f.target == "TVAL_TORQUE_CMD":
+                codec = db[f.target]
+                self._ranges[f.target] = {
+                    s.name: (s.minimum, s.maximum) for s in codec.spec.data_signals
+                }
+                if f.kind == "out_of_range":
+                    default_raw = _out_of_range_raw(codec, f.params["signal"], where)
+                    raw = f.params["raw"]
+                    self._raw[i] = default_raw if raw is None else raw
+                if f.kind == "wrong_dlc" and f.params["dlc"] == codec.spec.dlc:
+                    raise FaultConfigError(
+                        f"{where}.dlc = {codec.spec.dlc} is {f.target}'s own length"
+                    )
+            if f.kind == "foreign_flood" and f.params["frame_id"] in ids:
+                raise FaultConfigError(
+                    f"{where}.frame_id = {f.params['frame_id']:#x} is in the DBC: a flood "
+                    "needs a foreign ID"
+                )
+
+    def _active(self, name: str, t_ns: int, kinds: tuple[str, ...]) -> list[int]:
+        return [
+            i
+            for i, f in enumerate(self.faults)
+            if f.target == name and f.kind in kinds and f.active(t_ns)
+        ]
+
+    def signals(
+        self, name: str, values: dict[str, SignalValue], t_ns: int
+    ) -> dict[str, SignalValue]:
+        """The values a sensor node encodes, after the value faults."""
+        out = dict(values)
+        for i in self._active(name, t_ns, ("stuck_value",)):
+            held = self._held_signals.setdefault(i, self._last_signals.get(name, out))
+            out = dict(held)
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("noise_burst",)):
+            std = self.faults[i].params["std"]
+            for key, value in out.items():
+                if isinstance(value, float) and key != "SPEED_VALID":
+                    lo, hi = self._ranges[name][key]
+                    noisy = value + std * float(self._rngs[i].standard_normal())
+                    out[key] = min(max(noisy, lo), hi)
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("gnss_outage",)):
+            out["SPEED_VALID"] = 0
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("wheel_sensor_dead",)):
+            out[f"WHEEL_SPEED_{self.faults[i].params['wheel']}"] = None
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("rain_flapping",)):
+            f = self.faults[i]
+            period_ns = round(f.params["period_ms"] * 1e6)
+            if ((t_ns - f.start_ns) // period_ns) % 2 == 0:
+                out["SURFACE_STATE"] = f.params["state"]
+            self.affected[i] += 1
+        if not self._active(name, t_ns, ("stuck_value",)):
+            self._last_signals[name] = dict(values)
+        return out
+
+    def counter(self, name: str, counter: int, t_ns: int) -> int:
+        """The alive counter a node writes, after the counter faults."""
+        for i in self._active(name, t_ns, ("stuck_counter",)):
+            counter = self._held_counter.setdefault(i, counter)
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("counter_jump",)):
+            counter = (counter + self.faults[i].params["jump"]) % COUNTER_MODULO
+            self.affected[i] += 1
+        return counter
+
+    def payload(self, codec: MessageCodec, data: bytes, t_ns: int) -> bytes:
+        """The encoded frame, after the CRC, length and raw-value faults."""
+        name = codec.spec.name
+        out = bytearray(data)
+        for i in self._active(name, t_ns, ("out_of_range",)):
+            sig = next(s for s in codec.spec.signals if s.name == self.faults[i].params["signal"])
+            bits = int.from_bytes(out, "little")
+            mask = ((1 << sig.length) - 1) << sig.start_bit
+            bits = (bits & ~mask) | ((self._raw[i] << sig.start_bit) & mask)
+            out = bytearray(bits.to_bytes(len(out), "little"))
+            if codec.spec.data_id is not None:
+                apply_e2e(out, read_counter(out), codec.spec.data_id)
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("bad_crc",)):
+            out[0] ^= 0xFF
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("wrong_dlc",)):
+            dlc = self.faults[i].params["dlc"]
+            dlc = len(out) - 1 if dlc is None else dlc
+            out = out[:dlc] + bytearray(max(0, dlc - len(out)))
+            self.affected[i] += 1
+        return bytes(out)
+
+    def route(self, msg: can.Message, t_ns: int) -> list[can.Message]:
+        """The frames to send now for ``msg``: none (dropped, delayed) or ``msg``."""
+        for i in [j for j, f in enumerate(self.faults) if f.kind in ("drop", "delay")]:
+            f = self.faults[i]
+            if not f.active(t_ns) or self._ids.get(f.target) != msg.arbitration_id:
+                continue
+            if f.kind == "drop" and float(self._rngs[i].random()) < f.params["rate"]:
+                self.affected[i] += 1
+                return []
+            if f.kind == "delay":
+                self.affected[i] += 1
+                self._pending.append((t_ns + round(f.params["delay_ms"] * 1e6), msg))
+                return []
+        return [msg]
+
+    def extra(self, t_ns: int) -> list[can.Message]:
+        """Frames due now besides the nodes': delayed frames released, foreign floods."""
+        out: list[can.Message] = []
+        if self._pending:
+            keep = []
+            for due, msg in self._pending:
+                if due <= t_ns:
+                    msg.timestamp = t_ns / NS_PER_S
+                    out.append(msg)
+                else:
+                    keep.append((due, msg))
+            self._pending = keep
+        for i, f in enumerate(self.faults):
+            if f.kind == "foreign_flood" and f.active(t_ns):
+                fid = f.params["frame_id"]
+                for _ in range(f.params["frames_per_tick"]):
+                    out.append(
+                        can.Message(
+                            timestamp=t_ns / NS_PER_S,
+                            arbitration_id=fid,
+                            is_extended_id=False,
+                            data=bytes(8),
+                        )
+                    )
+                self.affected[i] += f.params["frames_per_tick"]
+        return out
+
+    def mcu_receives(self, msg: can.Message, t_ns: int) -> bool:
+        """Whether the motor controller takes ``msg`` (False while its command is lost)."""
+        for i in self._active("TVAL_TORQUE_CMD", t_ns, ("cmd_loss_at_mcu",)):
+            if msg.arbitration_id == self._ids["TVAL_TORQUE_CMD"]:
+                self.affected[i] += 1
+                return False
+        return True
+
+    def summary(self) -> list[dict[str, Any]]:
+        """Each fault with the frames it touched, for ``summary.json``."""
+        return [
+            {
+                "kind": f.kind,
+                "target": f.target,
+                "start_s": f.start_ns / NS_PER_S,
+                "end_s": f.end_ns / NS_PER_S,
+                **dict(f.params),
+                "frames_affected": n,
+            }
+            for f, n in zip(self.faults, self.affected, strict=True)
+        ]
 
 
 @dataclass(frozen=True, slots=True)

@@ -6,7 +6,8 @@ codec, last). Values are clamped to the DBC range before encoding, as a real sen
 saturates, and quantised by the signal's resolution.
 
 The motor controller (``BENCH_MCU``) monitors ``TVAL_TORQUE_CMD`` with the same receive
-monitor as the ECU and applies its torques (clamped to the vehicle's limits). If the
+monitor as the ECU and applies its torques (clamped to the vehicle's limits, and moved by
+at most the motor's torque rate per tick, as an inverter does). If the
 command is invalid (timed out after 3 of its cycles, or rejected frames) it falls back to
 the driver's torques, which it computes itself from ``DRIVER_DEMAND`` with the ECU's
 allocation, or to zero torque when the driver's demand is invalid too; ``MCU_STATUS``
@@ -20,6 +21,7 @@ import numpy.typing as npt
 from can import Message
 
 from sim_bench.driver import DriverGains
+from sim_bench.faults import FaultInjector
 from tval_ecu.can import frames
 from tval_ecu.can.bus import feed
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
@@ -62,6 +64,8 @@ class TxNode:
         self.codec = codec
         self.counter = 0
         self.sent = 0
+        #: Set by the bench when the scenario injects faults.
+        self.injector: FaultInjector | None = None
         self._ranges = {s.name: (s.minimum, s.maximum) for s in codec.spec.signals}
 
     def clamp(self, signal: str, value: float) -> float:
@@ -74,8 +78,15 @@ class TxNode:
         return t_ns % self.codec.spec.cycle_ns == 0
 
     def frame(self, signals: dict[str, SignalValue], t_ns: int) -> Message:
-        """Encode one frame (counter and CRC last) stamped with ``t_ns``."""
-        data = self.codec.encode(signals, self.counter)
+        """Encode one frame (counter and CRC last) stamped with ``t_ns``, faults applied."""
+        inj = self.injector
+        if inj is None:
+            data = self.codec.encode(signals, self.counter)
+        else:
+            name = self.codec.spec.name
+            signals = inj.signals(name, signals, t_ns)
+            data = self.codec.encode(signals, inj.counter(name, self.counter, t_ns))
+            data = inj.payload(self.codec, data, t_ns)
         self.counter = (self.counter + 1) % 16
         self.sent += 1
         return Message(
@@ -171,6 +182,8 @@ class MotorController:
         self.tx = TxNode(db["MCU_STATUS"])
         self.fallback = True
         self.fallback_ticks = 0
+        self._applied: FloatArray | None = None
+        self._last_t_ns: int | None = None
 
     @property
     def commands_accepted(self) -> int:
@@ -188,15 +201,23 @@ class MotorController:
         command = self._cmd.decoded(frames.torque_cmd_from)
         if self._cmd.status is RxStatus.OK and command is not None:
             self.fallback = False
-            cmd: FloatArray = np.array(command.torque_nm)
-            np.clip(cmd, -v.max_brake_torque_nm, v.max_drive_torque_nm, out=cmd)
-            return cmd
-        self.fallback = True
-        self.fallback_ticks += 1
-        drv = self._driver.decoded(frames.driver_demand_from)
-        if self._driver.status is RxStatus.OK and drv is not None and drv.accel_request_valid:
-            return driver_wheel_torques(drv.accel_request_m_s2, v)
-        return np.zeros(4)
+            target: FloatArray = np.array(command.torque_nm)
+        else:
+            self.fallback = True
+            self.fallback_ticks += 1
+            drv = self._driver.decoded(frames.driver_demand_from)
+            ok = self._driver.status is RxStatus.OK and drv is not None
+            if ok and drv is not None and drv.accel_request_valid:
+                target = driver_wheel_torques(drv.accel_request_m_s2, v)
+            else:
+                target = np.zeros(4)
+        np.clip(target, -v.max_brake_torque_nm, v.max_drive_torque_nm, out=target)
+        if self._applied is not None and self._last_t_ns is not None:
+            # The inverter's own rate limit: a fallback ramps, it does not step.
+            step = v.max_torque_rate_nm_s * (t_ns - self._last_t_ns) / NS_PER_S
+            target = np.clip(target, self._applied - step, self._applied + step)
+        self._applied, self._last_t_ns = target.copy(), t_ns
+        return target
 
     def ecu_mode(self) -> int:
         """Mode in the last accepted ``TVAL_STATUS`` (-1: none yet)."""

@@ -56,15 +56,28 @@ ESTIMATE_KEYS = (
     "est_dcee_increment_nm",
 )
 
-#: The ECU's TVAL_STATUS as the bench received it (blend weight, request flags; -1/NaN
-#: before the first frame).
-STATUS_KEYS = (
-    "ecu_blend_weight",
-    "ecu_req_energy",
-    "ecu_req_stability",
-    "ecu_req_availability",
-    "ecu_req_active",
+#: The ECU's TVAL_STATUS flags as the bench received them (0/1; NaN before the first).
+STATUS_FLAG_KEYS = tuple(
+    f"ecu_{name}"
+    for name in (
+        "req_energy",
+        "req_stability",
+        "req_availability",
+        "req_active",
+        "fault_wheel_speeds",
+        "fault_gnss",
+        "fault_driver_demand",
+        "fault_rain_light",
+        "fault_overrun",
+        "fault_estimator",
+        "est_reinit",
+        "est_meas_rejected",
+        "est_retro_reset",
+    )
 )
+#: The ECU's TVAL_STATUS as the bench received it (blend weight and flags; NaN before
+#: the first frame).
+STATUS_KEYS = ("ecu_blend_weight", *STATUS_FLAG_KEYS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,10 +195,8 @@ def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -
     st = tick.status
     if st is not None:
         rec["ecu_blend_weight"][k] = st.blend_weight
-        rec["ecu_req_energy"][k] = st.req_energy
-        rec["ecu_req_stability"][k] = st.req_stability
-        rec["ecu_req_availability"][k] = st.req_availability
-        rec["ecu_req_active"][k] = st.req_active
+        for key in STATUS_FLAG_KEYS:
+            rec[key][k] = getattr(st, key[4:])
 
 
 def _progress_text(t_s: float, mode: int | None) -> str:

@@ -25,6 +25,11 @@
     E = 0.3
     rain_sensor = "rain"      # required with an explicit set: dry, rain or snow
     rain_sensor_delay_s = 0.5 # optional, default 0
+    [[fault]]                 # optional: fault injection (sim_bench/faults.py)
+    kind = "bad_crc"
+    target = "WHEEL_SPEEDS"
+    start_s = 5.0
+    duration_s = 0.5
 
 Every key is checked: unknown keys, missing fields, wrong types, B/C/D/E outside the
 estimator prior box, times that do not increase and unknown cycles are refused with a
@@ -44,6 +49,7 @@ from typing import Any, Final
 
 from sim_bench.cycles import BUILTIN_CYCLES, CycleError, DriveCycle, builtin_cycle, load_cycle_csv
 from sim_bench.driver import DriverGains
+from sim_bench.faults import FaultConfigError, FaultSpec, parse_fault
 from sim_bench.sensors import NS_PER_S, SensorConfig
 from sim_bench.surfaces import (
     BUILTIN_SURFACES,
@@ -65,6 +71,7 @@ _TOP_KEYS: Final = (
     "sensors",
     "driver",
     "surface",
+    "fault",
 )
 _CYCLE_KEYS: Final = ("name", "file", "speed_offset_m_s")
 _SURFACE_KEYS: Final = (
@@ -96,6 +103,7 @@ class Scenario:
     surfaces: SurfaceSchedule
     sensors: SensorConfig
     driver: DriverGains
+    faults: tuple[FaultSpec, ...] = ()
 
     @property
     def duration_ns(self) -> int:
@@ -278,6 +286,22 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
         previous = t_s
         changes.append(change)
 
+    fault_entries = data.get("fault", [])
+    if not isinstance(fault_entries, list):
+        raise ScenarioError(f"{src}: fault must be an array of tables [[fault]]")
+    faults = []
+    for i, entry in enumerate(fault_entries):
+        try:
+            fault = parse_fault(entry, f"fault[{i}]")
+        except FaultConfigError as exc:
+            raise ScenarioError(f"{src}: {exc}") from None
+        if fault.start_ns >= round(duration_s * NS_PER_S):
+            raise ScenarioError(
+                f"{src}: fault[{i}].start_s = {fault.start_ns / NS_PER_S} is not before the end "
+                f"(duration_s = {duration_s})"
+            )
+        faults.append(fault)
+
     return Scenario(
         name=name,
         source=src,
@@ -288,6 +312,7 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
         surfaces=SurfaceSchedule(changes),
         sensors=sensors,
         driver=driver,
+        faults=tuple(faults),
     )
 
 

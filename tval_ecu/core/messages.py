@@ -51,6 +51,8 @@ class RxStatus(enum.Enum):
     TIMEOUT = "timeout"
     FRAME_ERRORS = "frame_errors"
     RECOVERING = "recovering"
+    SIGNAL_NOT_AVAILABLE = "signal_not_available"
+    """The frame is intact but a signal the ECU needs is SNA (a sensor reports a fault)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,7 +34,7 @@ from tval_ecu.can.bus import drain, feed
 from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
 from tval_ecu.config import EcuConfig
-from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth
+from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth, RxStatus
 from tval_ecu.core.step import EcuState, ecu_step
 from tval_ecu.runtime.clock import Clock
 
@@ -182,7 +182,13 @@ class EcuApp:
 
     def _received(self, name: str) -> Received[Any]:
         mon = self._rx[name]
-        return Received(mon.decoded(frames.ECU_RX_DECODERS[name]), mon.status, mon.fresh)
+        try:
+            message = mon.decoded(frames.ECU_RX_DECODERS[name])
+        except ValueError:
+            # An intact frame whose needed signal is SNA (a dead wheel-speed sensor):
+            # not usable, flagged as such; the step falls back as for any invalid input.
+            return Received(None, RxStatus.SIGNAL_NOT_AVAILABLE, mon.fresh)
+        return Received(message, mon.status, mon.fresh)
 
     def cycle(self, t_ns: int) -> EcuOutputs | None:
         """Run one cycle at time ``t_ns`` (module docstring).
