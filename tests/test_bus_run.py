@@ -280,7 +280,8 @@ def test_bench_cli_default_is_the_internal_ecu_with_a_bus_log(tmp_path, capsys):
     assert "error" in capsys.readouterr().err
 
 
-def test_sigterm_leaves_a_complete_readable_log(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_stop_signal_leaves_a_complete_readable_log(tmp_path, sig):
     log = tmp_path / "bus.blf"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     cmd = [sys.executable, "-m", "sim_bench.cli", "run", "--scenario", "eudc-mixed"]
@@ -296,7 +297,7 @@ def test_sigterm_leaves_a_complete_readable_log(tmp_path):
     while not (log.exists() and log.stat().st_size > 0) and time.monotonic() < deadline:
         time.sleep(0.1)
     time.sleep(1.0)
-    proc.send_signal(signal.SIGTERM)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "interrupted after" in err

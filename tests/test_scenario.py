@@ -151,3 +151,59 @@ def test_ice_runs_when_allowed(tmp_path):
     text = GOOD.replace('name = "dry"', 'name = "ice"\nallow_outside_prior = true')
     s = load_scenario(write(tmp_path, text))
     assert s.surfaces.surface_at(0).tyre.D == 0.1
+
+
+FAULT = """
+[[fault]]
+kind = "drop"
+target = "WHEEL_SPEEDS"
+start_s = 5.0
+duration_s = 0.5
+rate = 0.5
+"""
+
+
+def test_faults_are_read_with_their_parameters(tmp_path):
+    s = load_scenario(write(tmp_path, GOOD + FAULT))
+    (f,) = s.faults
+    assert (f.kind, f.target, f.start_ns, f.end_ns) == ("drop", "WHEEL_SPEEDS", 5e9, 5.5e9)
+    assert f.params == {"rate": 0.5}
+    defaults = load_scenario(
+        write(tmp_path, GOOD + '[[fault]]\nkind = "gnss_outage"\nstart_s = 1\nduration_s = 2\n')
+    )
+    assert defaults.faults[0].target == "GNSS_SPEED"
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (('kind = "drop"', 'kind = "melt"'), r"fault\[0\].kind = 'melt': allowed kinds are"),
+        (("rate = 0.5", "rate = 1.5"), r"fault\[0\].rate = 1.5 must be in \[0.0, 1.0\]"),
+        (("rate = 0.5", "rate = 0.0"), r"fault\[0\].rate = 0 drops nothing"),
+        (("rate = 0.5", 'rate = "half"'), r"fault\[0\].rate = 'half' must be a number"),
+        (("rate = 0.5", "jump = 3"), r"unknown key 'jump' for kind 'drop'; allowed: kind"),
+        (('target = "WHEEL_SPEEDS"', 'target = "TVAL_STATUS"'), "kind 'drop' acts on"),
+        (("start_s = 5.0\n", ""), r"fault\[0\].start_s is missing"),
+        (("duration_s = 0.5", "duration_s = 0.0"), r"duration_s = 0.0 must be > 0"),
+        (("start_s = 5.0", "start_s = 500.0"), r"fault\[0\].start_s = 500.0 is not before"),
+    ],
+)
+def test_bad_faults_name_the_key_and_the_range(tmp_path, change, message):
+    old, new = change
+    text = GOOD + FAULT
+    assert old in text
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(write(tmp_path, text.replace(old, new, 1)))
+
+
+def test_faults_that_need_the_dbc_are_checked_when_the_bench_starts(tmp_path):
+    from sim_bench.bus_link import BusOptions
+    from sim_bench.nodes import BenchSetupError
+    from sim_bench.runner import run_on_bus
+
+    bad = FAULT.replace('kind = "drop"', 'kind = "out_of_range"').replace(
+        "rate = 0.5", 'signal = "NO_SUCH"'
+    )
+    scenario = load_scenario(write(tmp_path, GOOD + bad))
+    with pytest.raises(BenchSetupError, match="signal = 'NO_SUCH' is not in WHEEL_SPEEDS"):
+        run_on_bus(scenario, BusOptions())

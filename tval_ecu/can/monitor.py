@@ -7,8 +7,10 @@ Per message, in the order a frame meets them:
    rejects the whole frame.
 2. Alive counter, with hysteresis: the counter must advance by 1..``max_counter_delta``
    (mod 16); a delta above 1 is accepted and counts the frames lost. A repeated counter
-   (delta 0) is rejected as a stale frame. A larger jump is rejected too, and the new
-   value becomes the reference, so the following frame re-synchronises (delta 1).
+   (delta 0) is rejected as a stale frame. A larger jump is rejected too; the monitor
+   follows the new sequence once the next frame continues it (1..``max_counter_delta``
+   after the jumped value), and otherwise keeps its reference, so a single stale or
+   replayed frame among the sender's does not disturb them.
 3. Debounce: ``errors_to_invalid`` rejected frames in a row make the message invalid;
    ``frames_to_recover`` accepted frames in a row make it valid again (and valid for the
    first time after start-up).
@@ -76,6 +78,7 @@ class MessageMonitor:
         self.last_accept_ns: int | None = None
         self.stats = MessageStats()
         self._last_counter: int | None = None
+        self._jump_counter: int | None = None
         self._good_in_row = 0
         self._bad_in_row = 0
         self._valid = False
@@ -93,15 +96,19 @@ class MessageMonitor:
             self._reject(exc.fault)
             return exc.fault
         if counter is not None and self._last_counter is not None:
+            step = self.params.max_counter_delta
             delta = (counter - self._last_counter) % COUNTER_MODULO
-            if delta == 0:
-                self._reject(FrameFault.COUNTER)
-                return FrameFault.COUNTER
-            if delta > self.params.max_counter_delta:
-                self._last_counter = counter
-                self._reject(FrameFault.COUNTER)
-                return FrameFault.COUNTER
-            self.stats.lost += delta - 1
+            if not 1 <= delta <= step:
+                jumped = self._jump_counter
+                if jumped is None or not 1 <= (counter - jumped) % COUNTER_MODULO <= step:
+                    if delta:  # a jump (not a repeat): a new sequence if the next follows it
+                        self._jump_counter = counter
+                    self._reject(FrameFault.COUNTER)
+                    return FrameFault.COUNTER
+                # The second frame of a new sequence confirms it: follow the sender.
+            else:
+                self.stats.lost += delta - 1
+        self._jump_counter = None
         self._last_counter = counter
         self.signals = signals
         self.last_accept_ns = t_ns

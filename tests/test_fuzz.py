@@ -1,0 +1,125 @@
+"""Property-based fuzzing of the ECU's CAN input (hypothesis): random frames, IDs inside
+and outside the DBC, random lengths and bytes, frames with a valid CRC around random
+payloads, random flags and timestamps (equal, backwards, NaN) into the ECU's cycle. It
+must never raise, never count a step error, and never send an unsafe or malformed torque.
+
+Bounded in CI: ``TVAL_FUZZ_EXAMPLES`` examples (default 150), derandomized so a run is
+reproducible; ``TVAL_FUZZ_SEED=N`` draws a different, still reproducible, set. For a
+longer campaign: ``TVAL_FUZZ_EXAMPLES=20000 TVAL_FUZZ_SEED=$RANDOM pytest
+tests/test_fuzz.py``.
+"""
+
+import math
+import os
+
+import can
+import hypothesis.strategies as st
+from hypothesis import HealthCheck, given, seed, settings
+
+from tests.helpers import DB, P, received, send_inputs
+from tval_ecu.can.e2e import apply_e2e
+from tval_ecu.config import default_config, with_particles
+from tval_ecu.runtime.app import EcuApp
+from tval_ecu.runtime.clock import SimulatedClock
+from tval_ecu.vehicle import load_vehicle
+
+VEHICLE = load_vehicle()
+EXAMPLES = int(os.environ.get("TVAL_FUZZ_EXAMPLES", "150"))
+SEED = os.environ.get("TVAL_FUZZ_SEED")
+CONFIG = with_particles(default_config(), 200)
+CMD = DB["TVAL_TORQUE_CMD"]
+RX_IDS = sorted(DB.ids_received_by("TVAL_ECU"))
+ALL_IDS = sorted(s.frame_id for s in DB.specs)
+WARM_CYCLES = 40
+STEP_NM = VEHICLE.max_torque_rate_nm_s * P / 1e9 + 0.5
+
+timestamps = st.one_of(
+    st.floats(min_value=-1.0, max_value=10.0),
+    st.just(math.nan),
+    st.just(math.inf),
+    st.sampled_from([0.0, WARM_CYCLES * P / 1e9]),  # equal stamps
+)
+
+
+@st.composite
+def frames(draw):
+    """One frame: random bytes, or a DBC message with a valid CRC over random payload."""
+    if draw(st.booleans()):
+        spec = DB.by_id[draw(st.sampled_from(RX_IDS))].spec
+        payload = bytearray(draw(st.binary(min_size=spec.dlc, max_size=spec.dlc)))
+        if spec.data_id is not None:
+            apply_e2e(payload, draw(st.integers(0, 15)), spec.data_id)
+        frame_id, data = spec.frame_id, bytes(payload)
+    else:
+        frame_id = draw(st.one_of(st.sampled_from(ALL_IDS), st.integers(0, 0x7FF)))
+        data = draw(st.binary(min_size=0, max_size=8))
+    extended = draw(st.booleans()) if draw(st.integers(0, 9)) == 0 else False
+    return can.Message(
+        timestamp=draw(timestamps),
+        arbitration_id=frame_id if not extended else frame_id | 0x1000_0000,
+        is_extended_id=extended,
+        is_remote_frame=draw(st.integers(0, 19)) == 0,
+        is_error_frame=draw(st.integers(0, 19)) == 0,
+        data=data,
+    )
+
+
+def check_safe(commands):
+    """Every TVAL_TORQUE_CMD decodes, is finite, inside the limits and rate-limited."""
+    previous = None
+    for msg in commands:
+        signals, _ = CMD.decode(msg.data)  # raises on a bad CRC, length or range
+        torques = []
+        for w in ("FL", "FR", "RL", "RR"):
+            t = signals[f"TORQUE_{w}"]
+            assert isinstance(t, float) and math.isfinite(t)
+            assert -VEHICLE.max_brake_torque_nm <= t <= VEHICLE.max_drive_torque_nm
+            torques.append(t)
+        if previous is not None:
+            assert max(abs(a - b) for a, b in zip(torques, previous, strict=True)) <= STEP_NM
+        previous = torques
+
+
+def _settings(f):
+    f = settings(
+        max_examples=EXAMPLES,
+        deadline=None,
+        derandomize=SEED is None,
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+        database=None,
+    )(f)
+    return seed(int(SEED))(f) if SEED is not None else f
+
+
+@_settings
+@given(
+    batches=st.lists(st.lists(frames(), max_size=25), min_size=1, max_size=4),
+    keep_inputs=st.booleans(),
+)
+def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, keep_inputs):
+    ecu = can.Bus(interface="virtual", channel="fuzz", preserve_timestamps=True)
+    bench = can.Bus(interface="virtual", channel="fuzz", preserve_timestamps=True)
+    try:
+        app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
+        counters: dict[str, int] = {}
+        for k in range(WARM_CYCLES):  # a running ECU: estimator initialised, TVAL may act
+            send_inputs(bench, k, counters)
+            app.cycle(k * P)
+        out = [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
+        for j, batch in enumerate(batches):
+            k = WARM_CYCLES + j
+            if keep_inputs:  # the real inputs go on among the garbage
+                send_inputs(bench, k, counters)
+            for msg in batch:
+                bench.send(msg)
+            app.cycle(k * P)
+            out += [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
+        for j in range(len(batches), len(batches) + 5):  # and afterwards
+            app.cycle((WARM_CYCLES + j) * P)
+            out += [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
+        assert app.counters.step_errors == 0 and app.counters.encode_errors == 0
+        assert app.counters.send_errors == 0
+        check_safe(out)
+    finally:
+        ecu.shutdown()
+        bench.shutdown()
