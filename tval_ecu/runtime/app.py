@@ -37,6 +37,7 @@ from tval_ecu.config import EcuConfig
 from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth, RxStatus
 from tval_ecu.core.step import EcuState, ecu_step
 from tval_ecu.runtime.clock import Clock
+from tval_ecu.runtime.memory import keep_heap
 
 #: DBC node name of the ECU.
 ECU_NODE = "TVAL_ECU"
@@ -143,6 +144,7 @@ class EcuApp:
     """
 
     def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
+        keep_heap()  # once per process: no page faults on the cycle's temporaries
         self.db = db
         self.config = config
         self.bus = bus
