@@ -343,10 +343,11 @@ def _simulate(
                 wheel_power[k] = wheel_power_w(torque, 0.5 * (omega_start + state.omega_rad_s))
                 surface_index[k] = idx
                 rain_code[k] = RAIN_SENSOR_STATES.index(schedule.rain_sensor_at(t_end_ns))
-                if k % 256 == 0:
-                    bar.update(min(256, n - k))
+                if k % 256 == 255 or k == n - 1:
                     if progress:
-                        bar.set_postfix_str(_progress_text(t_end_s, ecu_mode[k] if link else None))
+                        mode = ecu_mode[k] if link is not None else None
+                        bar.set_postfix_str(_progress_text(t_end_s, mode), refresh=False)
+                    bar.update(k + 1 - bar.n)
                 completed = k + 1
         except KeyboardInterrupt:
             # Ctrl-C without a stop event: stop here; the with-block still closes the bus

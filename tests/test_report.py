@@ -2,6 +2,7 @@
 comparison (`tval-bench compare`)."""
 
 import json
+import re
 
 import matplotlib.image
 
@@ -163,3 +164,42 @@ def test_report_refuses_a_folder_without_a_run(tmp_path, capsys):
     (tmp_path / "run" / "timeseries.npz").write_bytes(b"not an npz")
     assert bench_main(["report", str(tmp_path / "run")]) == 2
     assert "not a readable time-series file" in capsys.readouterr().err
+
+
+def _on_a_terminal(args):
+    """Run tval-bench in a pseudo-terminal (160 columns); return what it printed."""
+    import fcntl
+    import os
+    import pty
+    import struct
+    import subprocess
+    import sys
+    import termios
+
+    master, slave = pty.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 160, 0, 0))
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sim_bench.cli", *args], stdout=slave, stderr=slave
+    )
+    os.close(slave)
+    out = b""
+    while True:
+        try:
+            chunk = os.read(master, 4096)
+        except OSError:  # the child closed the terminal
+            break
+        if not chunk:
+            break
+        out += chunk
+    os.close(master)
+    assert proc.wait(timeout=120) == 0
+    return out.decode(errors="replace").replace("\r", "\n")
+
+
+def test_progress_bar_shows_simulated_time_and_the_ecu_mode_unless_quiet(tmp_path):
+    args = ["run", "--scenario", "short-mixed", "--duration", "3", "--particles", "300"]
+    args += ["--out", str(tmp_path / "o"), "--no-plots"]
+    shown = _on_a_terminal(args)
+    bars = [line for line in shown.splitlines() if "tick/s" in line]
+    assert any(re.search(r"/300 .*, t=\d+\.\d s, ECU [A-Z_]+", bar) for bar in bars), bars
+    assert "tick/s" not in _on_a_terminal([*args, "--quiet"])
