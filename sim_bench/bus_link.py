@@ -130,10 +130,10 @@ class BusLink:
             period_ns_from_rate(sensors.wheel_speed_rate_hz, "sensors.wheel_speed_rate_hz"),
             scenario.driver,
         )
-        if self.nodes.driver.codec.spec.cycle_ns != DRIVER_PERIOD_NS:
+        if self.nodes.driver.codec.spec.cycle_ns % DRIVER_PERIOD_NS:
             raise BenchSetupError(
                 f"DRIVER_DEMAND's DBC cycle time {self.nodes.driver.codec.spec.cycle_ns} ns "
-                f"differs from the driver model's period {DRIVER_PERIOD_NS} ns"
+                f"is not a multiple of the driver model's period {DRIVER_PERIOD_NS} ns"
             )
         for codec in (*(n.codec for n in self.nodes.nodes), db["MCU_STATUS"]):
             if codec.spec.cycle_ns % tick_ns:
