@@ -1,6 +1,7 @@
 """The vcan tier (``pytest -m vcan``): tval on a real SocketCAN vcan0.
 
-Where this machine's kernel has no CAN, ``scripts/vcan-qemu`` boots Debian's kernel under
+On a host with AF_CAN and a vcan0 (``scripts/vcan-up``) the tier runs directly. Where the
+kernel has no CAN, ``scripts/vcan-qemu`` boots Debian's kernel under
 QEMU (TCG) with this machine's root shared read-only and runs the tier's commands in it.
 Without QEMU and busybox the tier skips with the reason, unless ``TVAL_REQUIRE_VCAN=1``
 (``.ci/run``), where that is an error.
@@ -18,6 +19,7 @@ import itertools
 import json
 import os
 import shutil
+import socket
 import subprocess
 from collections import Counter
 from pathlib import Path
@@ -36,20 +38,31 @@ PERIOD_S = 0.01 * SLOW
 #: The relaxed deadline: each command at most this long after the previous one.
 DEADLINE_S = 0.25
 
+#: A host whose kernel has CAN and a vcan0 (a user's Linux laptop): run there directly.
+DIRECT = hasattr(socket, "AF_CAN") and Path("/sys/class/net/vcan0").exists()
 _missing = shutil.which("qemu-system-x86_64") is None or shutil.which("busybox") is None
-if _missing and os.environ.get("TVAL_REQUIRE_VCAN") == "1":
+if not DIRECT and _missing and os.environ.get("TVAL_REQUIRE_VCAN") == "1":
     raise RuntimeError("TVAL_REQUIRE_VCAN=1 but QEMU or busybox is not installed")
 pytestmark = [
     pytest.mark.vcan,
     pytest.mark.skipif(
-        _missing,
-        reason="QEMU or busybox not installed (apt-get install qemu-system-x86 busybox-static)",
+        not DIRECT and _missing,
+        reason="no vcan0 here, and QEMU or busybox not installed for the guest (apt-get "
+        "install qemu-system-x86 busybox-static)",
     ),
 ]
 
 
 def _guest(tmp_path, *command, timeout=420):
+    """Run ``command`` where vcan0 exists: on this host, or in the QEMU guest."""
     out = tmp_path / "guest"
+    out.mkdir()
+    if DIRECT:
+        env = {**os.environ, "TVAL_VCAN_OUT": str(out)}
+        result = subprocess.run(
+            command, cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout
+        )
+        return result, out
     cmd = [str(REPO / "scripts" / "vcan-qemu"), "--timeout", str(timeout), "--memory", "1024"]
     cmd += ["--out", str(out), "--", *command]
     result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout + 60)
