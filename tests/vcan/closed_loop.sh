@@ -12,22 +12,22 @@ CANDUMP=$!
 .venv/bin/tval-ecu --interface socketcan --channel vcan0 --dbc "$DBC" --config "$CFG" \
     > "$OUT/ecu.json" 2> "$OUT/ecu.err" &
 ECU=$!
+# Wait until candump has seen a frame with ID $1 (from $2), at most 300 s.
+wait_for() {
+    i=0
+    until grep -q " $1#" "$OUT/candump.log" 2>/dev/null; do
+        i=$((i + 1)); [ $i -gt 600 ] && { echo "no $2 frame after 300 s" >&2; exit 3; }
+        sleep 0.5
+    done
+}
 # The bench starts once the ECU is on the bus (its TVAL_STATUS, ID 101).
-i=0
-until grep -q " 101#" "$OUT/candump.log" 2>/dev/null; do
-    i=$((i + 1)); [ $i -gt 600 ] && { echo "no ECU frame after 300 s" >&2; exit 3; }
-    sleep 0.5
-done
+wait_for 101 ECU
 .venv/bin/tval-bench run --scenario "$SCEN" --dbc "$DBC" --ecu external --realtime \
     --interface socketcan --channel vcan0 --out "$OUT/run" --no-plots --quiet \
     2> "$OUT/bench.err" &
 BENCH=$!
 # Inject once the bench's wheel speeds (ID 1A0) are on the bus, and 2 s into its run.
-i=0
-until grep -q " 1A0#" "$OUT/candump.log" 2>/dev/null; do
-    i=$((i + 1)); [ $i -gt 600 ] && { echo "no bench frame after 300 s" >&2; exit 3; }
-    sleep 0.5
-done
+wait_for 1A0 bench
 sleep 2
 cansend vcan0 "$BAD_CRC" && echo "bad_crc $(date +%s.%N)" >> "$OUT/injected.txt"
 sleep 0.5
