@@ -173,8 +173,11 @@ def test_ecu_and_bench_in_two_processes_on_vcan0_with_candump_and_cansend(tmp_pa
     cmds = [t for t in cmds if t <= last]
     gaps = [b - a for a, b in itertools.pairwise(cmds)]
     assert max(gaps) <= DEADLINE_S, max(gaps)
-    # An overrunning cycle makes the scheduler skip a deadline: measured 5 % of them.
-    assert len(cmds) >= 0.85 * (last - first) / PERIOD_S
+    # Every cycle the ECU ran sent its command: none was lost on the way to candump.
+    assert sum(1 for m in dumped if m.arbitration_id == cmd_id) == ecu["cycles"]
+    # An overrunning cycle makes the scheduler skip the next deadline (no burst of
+    # catch-up cycles): measured 3-20 % of them skipped under emulation, so a loose floor.
+    assert len(cmds) >= 0.6 * (last - first) / PERIOD_S
     assert summary["bus"]["mcu_fallback_s"] <= 0.5  # its start-up, before the first command
     assert summary["bus"]["mcu_commands_accepted"] >= len(cmds) - 2
     print(
