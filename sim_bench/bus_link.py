@@ -32,7 +32,7 @@ import numpy.typing as npt
 
 from sim_bench.buslog import FrameLog
 from sim_bench.driver import DRIVER_PERIOD_NS
-from sim_bench.faults import DroppingBus, DropWindow, FaultConfigError, FaultInjector
+from sim_bench.faults import DroppingBus, FaultConfigError, FaultInjector
 from sim_bench.nodes import BenchSetupError, MotorController, SensorNodes
 from sim_bench.replay import write_side_file
 from sim_bench.scenario import Scenario
@@ -62,7 +62,6 @@ class BusOptions:
     channel: str = DEFAULT_CHANNEL
     realtime: bool = False
     log_path: Path | None = None
-    drops: tuple[DropWindow, ...] = ()
     ecu_config: EcuConfig | None = None
 
     def __post_init__(self) -> None:
@@ -78,8 +77,6 @@ class BusOptions:
                 f"lock-step runs on python-can's virtual interface; --interface "
                 f"{self.interface} needs --realtime"
             )
-        if self.drops and (self.realtime or self.ecu != "internal"):
-            raise BenchSetupError("frame drops are injected in lock-step with the internal ECU")
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,6 +147,11 @@ class BusLink:
                 raise BenchSetupError(f"{scenario.source}: {exc}") from None
             for node in (*self.nodes.nodes, self.mcu.tx):
                 node.injector = self.injector
+            if self.injector.drops_ecu_frames and (options.realtime or options.ecu != "internal"):
+                raise BenchSetupError(
+                    f"{scenario.source}: dropping the ECU's frames needs lock-step with the "
+                    "internal ECU"
+                )
         self.ecu_config = (
             options.ecu_config
             if options.ecu_config is not None
@@ -191,8 +193,8 @@ class BusLink:
             )
             if o.ecu == "internal" and not o.realtime:
                 bus = open_bus(o.interface, o.channel)
-                if o.drops:
-                    self._dropper = DroppingBus(bus, o.drops)
+                if self.injector is not None and self.injector.drops_ecu_frames:
+                    self._dropper = DroppingBus(bus, self.injector)
                     bus = self._dropper
                 self._ecu_bus = bus
                 self.ecu_app = EcuApp(self.db, self.ecu_config, bus, self._ecu_clock)

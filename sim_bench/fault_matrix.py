@@ -30,6 +30,7 @@ import dataclasses
 import json
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Final
 
@@ -134,20 +135,45 @@ def _ms(t: FloatArray, k: int | None, t0_s: float) -> float | None:
     return None if k is None else max(0.0, 1e3 * (float(t[k]) - t0_s))
 
 
-def _rx_fault_count(log: Path, db: CanDatabase, t_s: FloatArray) -> FloatArray:
-    """``TVAL_DIAG.RX_FAULT_COUNT`` as received, held between frames, at each tick's end."""
-    diag = db["TVAL_DIAG"]
+@dataclass(frozen=True, slots=True)
+class _EcuFrames:
+    """What the ECU put on the bus, from the log in one pass."""
+
+    bad_frames: int
+    """ECU frames that fail their own DBC check."""
+    cmd_nm: FloatArray
+    """(frames, 4) torques of every TVAL_TORQUE_CMD."""
+    rx_fault_count: FloatArray
+    """TVAL_DIAG.RX_FAULT_COUNT as received, held between frames, at each tick's end."""
+
+
+def _ecu_frames(log: Path, db: CanDatabase, t_s: FloatArray) -> _EcuFrames:
+    ecu_ids = db.ids_sent_by("TVAL_ECU")
+    cmd_id = db["TVAL_TORQUE_CMD"].spec.frame_id
+    diag_id = db["TVAL_DIAG"].spec.frame_id
+    bad_frames = 0
+    torques = []
     times, counts = [0.0], [0.0]
     with can.LogReader(str(log)) as reader:
         for msg in reader:
-            if msg.arbitration_id == diag.spec.frame_id:
-                value = diag.decode(msg.data)[0]["RX_FAULT_COUNT"]
+            if msg.arbitration_id not in ecu_ids:
+                continue
+            try:
+                signals, _ = db.by_id[msg.arbitration_id].decode(msg.data)
+            except FrameError:
+                bad_frames += 1
+                continue
+            if msg.arbitration_id == cmd_id:
+                torques.append([signals[f"TORQUE_{w}"] for w in ("FL", "FR", "RL", "RR")])
+            elif msg.arbitration_id == diag_id:
+                value = signals["RX_FAULT_COUNT"]
                 if isinstance(value, float):
                     times.append(msg.timestamp)
                     counts.append(value)
     idx = np.searchsorted(np.array(times), t_s - 1e-9, side="right") - 1
-    result: FloatArray = np.array(counts)[np.maximum(idx, 0)]
-    return result
+    return _EcuFrames(
+        bad_frames, np.array(torques, dtype=float), np.array(counts)[np.maximum(idx, 0)]
+    )
 
 
 def measure(kind: str, result: RunResult, log: Path) -> dict[str, Any]:
@@ -156,7 +182,8 @@ def measure(kind: str, result: RunResult, log: Path) -> dict[str, Any]:
     t = ts["t_s"] - (ts["t_s"][1] - ts["t_s"][0])  # the tick's start: when it was decided
     flag_key = FLAG[kind]
     db = load_database()
-    rx_faults = _rx_fault_count(log, db, ts["t_s"])
+    ecu = _ecu_frames(log, db, ts["t_s"])
+    rx_faults = ecu.rx_fault_count
     flag: npt.NDArray[np.bool_] | None = None
     if flag_key == "diag_rx_fault_count":
         flag = np.diff(rx_faults, prepend=rx_faults[0]) > 0
@@ -187,23 +214,7 @@ def measure(kind: str, result: RunResult, log: Path) -> dict[str, Any]:
                 "recovered_ms": _ms(t, recovered, b),
             }
         )
-    ecu_ids = db.ids_sent_by("TVAL_ECU")
-    cmd = db["TVAL_TORQUE_CMD"]
-    bad_frames = 0
-    torques = []
-    with can.LogReader(str(log)) as reader:
-        for msg in reader:
-            if msg.arbitration_id not in ecu_ids:
-                continue
-            codec = db.by_id[msg.arbitration_id]
-            try:
-                signals, _ = codec.decode(msg.data)
-            except FrameError:
-                bad_frames += 1
-                continue
-            if msg.arbitration_id == cmd.spec.frame_id:
-                torques.append([signals[f"TORQUE_{w}"] for w in ("FL", "FR", "RL", "RR")])
-    cmd_nm = np.array(torques, dtype=float)
+    cmd_nm = ecu.cmd_nm
     step_nm = np.abs(np.diff(cmd_nm, axis=0)).max() if len(cmd_nm) > 1 else 0.0
     bus = result.summary["bus"]
     d_rel = ts["est_peak_mu"][-1] / ts["peak_mu"][-1] - 1.0
@@ -215,7 +226,7 @@ def measure(kind: str, result: RunResult, log: Path) -> dict[str, Any]:
         "frames_affected": [f["frames_affected"] for f in bus["faults"]],
         "ecu_step_errors": bus["ecu_step_errors"],
         "ecu_cycles": bus["ecu_cycles"],
-        "ecu_frames_failing_dbc": bad_frames,
+        "ecu_frames_failing_dbc": ecu.bad_frames,
         "ecu_frames_non_finite": int(np.count_nonzero(~np.isfinite(cmd_nm))),
         "cmd_abs_max_nm": float(np.max(np.abs(cmd_nm))) if cmd_nm.size else 0.0,
         "cmd_step_max_nm": float(step_nm),

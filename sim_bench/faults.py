@@ -30,9 +30,12 @@ Kinds, by where they act (every one only in [start_s, start_s + duration_s)):
   (the motor controller does not receive ``TVAL_TORQUE_CMD``: a broken receive path; the
   frames are still on the bus and in the log).
 
+``drop`` may also target one of the ECU's own messages (:data:`ECU_MESSAGES`): the
+internal ECU's bus is then a :class:`DroppingBus`, which asks the same injector before each
+send (tests of the motor controller's timeout).
+
 Random choices (drops, noise) come from a generator seeded by the scenario's seed and the
-fault's index, so a run stays reproducible. :class:`DroppingBus` drops frames of the
-ECU's own messages (tests of the motor controller's timeout).
+fault's index, so a run stays reproducible.
 """
 
 from __future__ import annotations
@@ -51,6 +54,16 @@ from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e, read_counter
 NS_PER_S = 1_000_000_000
 
 SENSOR_MESSAGES: Final = ("WHEEL_SPEEDS", "GNSS_SPEED", "DRIVER_DEMAND", "RAIN_LIGHT")
+#: The ECU's messages: ``drop`` may target them too (lock-step, internal ECU only).
+ECU_MESSAGES: Final = (
+    "TVAL_TORQUE_CMD",
+    "TVAL_STATUS",
+    "TVAL_ESTIMATE",
+    "TVAL_SAFETY",
+    "TVAL_DIAG",
+    "TVAL_DIAG_EST",
+    "TVAL_LEARNING",
+)
 WHEELS: Final = ("FL", "FR", "RL", "RR")
 SURFACE_STATES: Final = ("dry", "rain", "snow")
 
@@ -66,7 +79,7 @@ class _Param:
 
 #: kind -> (allowed targets, default target or None, parameters).
 FAULT_KINDS: Final[dict[str, tuple[tuple[str, ...], str | None, dict[str, _Param]]]] = {
-    "drop": (SENSOR_MESSAGES, None, {"rate": _Param(float, 0.0, 1.0, 1.0)}),
+    "drop": (SENSOR_MESSAGES + ECU_MESSAGES, None, {"rate": _Param(float, 0.0, 1.0, 1.0)}),
     "delay": (SENSOR_MESSAGES, None, {"delay_ms": _Param(float, 1.0, 1000.0, 50.0)}),
     "stuck_counter": (SENSOR_MESSAGES, None, {}),
     "counter_jump": (SENSOR_MESSAGES, None, {"jump": _Param(int, 3, COUNTER_MODULO - 1, 5)}),
@@ -229,10 +242,14 @@ class FaultInjector:
         self._raw: dict[int, int] = {}
         self._ranges: dict[str, dict[str, tuple[float, float]]] = {}
         self._ids = {s.name: s.frame_id for s in db.specs}
+        self._routed = [i for i, f in enumerate(faults) if f.kind in ("drop", "delay")]
+        self._by_target: dict[str, list[int]] = {}
+        for i, f in enumerate(faults):
+            self._by_target.setdefault(f.target, []).append(i)
         ids = set(self._ids.values())
         for i, f in enumerate(faults):
             where = f"fault[{i}] ({f.kind})"
-            if f.target in SENSOR_MESSAGES or f.target == "TVAL_TORQUE_CMD":
+            if f.target in SENSOR_MESSAGES or f.target in ECU_MESSAGES:
                 codec = db[f.target]
                 self._ranges[f.target] = {
                     s.name: (s.minimum, s.maximum) for s in codec.spec.data_signals
@@ -254,8 +271,8 @@ class FaultInjector:
     def _active(self, name: str, t_ns: int, kinds: tuple[str, ...]) -> list[int]:
         return [
             i
-            for i, f in enumerate(self.faults)
-            if f.target == name and f.kind in kinds and f.active(t_ns)
+            for i in self._by_target.get(name, ())
+            if self.faults[i].kind in kinds and self.faults[i].active(t_ns)
         ]
 
     def signals(
@@ -263,7 +280,8 @@ class FaultInjector:
     ) -> dict[str, SignalValue]:
         """The values a sensor node encodes, after the value faults."""
         out = dict(values)
-        for i in self._active(name, t_ns, ("stuck_value",)):
+        stuck = self._active(name, t_ns, ("stuck_value",))
+        for i in stuck:
             held = self._held_signals.setdefault(i, self._last_signals.get(name, out))
             out = dict(held)
             self.affected[i] += 1
@@ -287,7 +305,7 @@ class FaultInjector:
             if ((t_ns - f.start_ns) // period_ns) % 2 == 0:
                 out["SURFACE_STATE"] = f.params["state"]
             self.affected[i] += 1
-        if not self._active(name, t_ns, ("stuck_value",)):
+        if not stuck:
             self._last_signals[name] = dict(values)
         return out
 
@@ -326,9 +344,9 @@ class FaultInjector:
 
     def route(self, msg: can.Message, t_ns: int) -> list[can.Message]:
         """The frames to send now for ``msg``: none (dropped, delayed) or ``msg``."""
-        for i in [j for j, f in enumerate(self.faults) if f.kind in ("drop", "delay")]:
+        for i in self._routed:
             f = self.faults[i]
-            if not f.active(t_ns) or self._ids.get(f.target) != msg.arbitration_id:
+            if not f.active(t_ns) or self._ids[f.target] != msg.arbitration_id:
                 continue
             if f.kind == "drop" and float(self._rngs[i].random()) < f.params["rate"]:
                 self.affected[i] += 1
@@ -374,6 +392,11 @@ class FaultInjector:
                 return False
         return True
 
+    @property
+    def drops_ecu_frames(self) -> bool:
+        """Whether a fault drops frames the ECU sends."""
+        return any(f.target in ECU_MESSAGES and f.kind == "drop" for f in self.faults)
+
     def summary(self) -> list[dict[str, Any]]:
         """Each fault with the frames it touched, for ``summary.json``."""
         return [
@@ -389,32 +412,18 @@ class FaultInjector:
         ]
 
 
-@dataclass(frozen=True, slots=True)
-class DropWindow:
-    """Drop every frame with ``frame_id`` stamped in [start_ns, end_ns)."""
-
-    frame_id: int
-    start_ns: int
-    end_ns: int
-
-    def covers(self, frame_id: int, t_ns: int) -> bool:
-        """Whether a frame with this ID and time is dropped."""
-        return frame_id == self.frame_id and self.start_ns <= t_ns < self.end_ns
-
-
 class DroppingBus(can.BusABC):
-    """A bus that forwards to ``inner`` except frames inside a :class:`DropWindow`."""
+    """The internal ECU's bus: forwards to ``inner`` what the injector's drops let through."""
 
-    def __init__(self, inner: can.BusABC, windows: tuple[DropWindow, ...]) -> None:
+    def __init__(self, inner: can.BusABC, injector: FaultInjector) -> None:
         self._inner = inner
-        self.windows = windows
+        self.injector = injector
         self.dropped = 0
         super().__init__(channel=getattr(inner, "channel_info", "dropping"))
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        """Send ``msg`` unless a window drops it."""
-        t_ns = round(msg.timestamp * NS_PER_S)
-        if any(w.covers(msg.arbitration_id, t_ns) for w in self.windows):
+        """Send ``msg`` unless a ``drop`` fault takes it (the frame's stamp is its time)."""
+        if not self.injector.route(msg, round(msg.timestamp * NS_PER_S)):
             self.dropped += 1
             return
         self._inner.send(msg, timeout)

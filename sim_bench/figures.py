@@ -116,12 +116,16 @@ def write_figures(
     w1 = np.nan_to_num(ts["ecu_blend_weight"], nan=0.0) if has_ecu else np.zeros_like(t)
     paths: list[Path] = []
 
-    def save(fig: Any, name: str) -> None:
-        for ax in fig.axes:
-            if ax.get_label() != "<colorbar>":
-                ax.grid(True, lw=0.3, alpha=0.5)
-        fig.axes[-1].set_xlabel("time (s)")
-        fig.tight_layout()
+    def save(fig: Any, name: str, axes: list[Any] | None = None, tight: bool = True) -> None:
+        # ``axes``: those to grid, the last one labelled with the time (default: all but a
+        # colour bar); a colour bar's layout is not one tight_layout can keep.
+        if axes is None:
+            axes = [a for a in fig.axes if a.get_label() != "<colorbar>"]
+        for a in axes:
+            a.grid(True, lw=0.3, alpha=0.5)
+        axes[-1].set_xlabel("time (s)")
+        if tight:
+            fig.tight_layout()
         path = out_dir / f"{name}.png"
         fig.savefig(path, dpi=110)
         plt.close(fig)
@@ -198,15 +202,7 @@ def write_figures(
     if image is not None:
         fig.colorbar(image, ax=list(ax), label="TVAL weight $w_1$ (-)", pad=0.01)
         fig.suptitle("Tyre forces with the TVAL weight $w_1$ (white: driver only)")
-        fig.axes[-2].set_xlabel("time (s)")
-        path = out_dir / "tyreforce.png"
-        for a in ax:
-            a.grid(True, lw=0.3, alpha=0.5)
-        fig.savefig(path, dpi=110)  # colorbar layout: no tight_layout
-        plt.close(fig)
-        paths.append(path)
-    else:
-        save(fig, "tyreforce")
+    save(fig, "tyreforce", list(ax), tight=image is None)
 
     fig, ax = plt.subplots(figsize=(10, 4))
     _shade(ax, spans)
@@ -254,11 +250,7 @@ def write_figures(
     ax2.set_ylim(0.0, 1.05)
     ax2.set_ylabel("TVAL weight $w_1$ (-)", color="#1f4fb4")
     ax.legend(loc="upper left", fontsize="small", ncol=3)
-    ax.set_xlabel("time (s)")
-    fig.tight_layout()
-    fig.savefig(out_dir / "paramd.png", dpi=110)
-    plt.close(fig)
-    paths.append(out_dir / "paramd.png")
+    save(fig, "paramd", [ax])
 
     for axle in ("front", "rear"):
         fig, ax = plt.subplots(figsize=(10, 4))

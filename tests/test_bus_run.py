@@ -17,10 +17,10 @@ import cantools
 import numpy as np
 import pytest
 
-from sim_bench.bus_link import BusOptions
+from sim_bench.bus_link import BusLink, BusOptions
 from sim_bench.buslog import FrameLog, LogFormatError
 from sim_bench.cli import main as bench_main
-from sim_bench.faults import DropWindow
+from sim_bench.faults import parse_fault
 from sim_bench.figures import BENCH_FIGURES, ECU_FIGURES
 from sim_bench.nodes import BenchSetupError
 from sim_bench.runner import run_on_bus
@@ -93,11 +93,12 @@ def test_eudc_mixed_driver_only_over_can_tracks_and_the_ecu_answers_every_cycle(
 
 
 def test_dropped_torque_commands_make_the_motor_controller_fall_back(tmp_path):
-    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=14.0)
-    cmd_id = DB["TVAL_TORQUE_CMD"].spec.frame_id
-    drop = DropWindow(cmd_id, 10_000_000_000, 10_500_000_000)
+    drop = parse_fault(
+        {"kind": "drop", "target": "TVAL_TORQUE_CMD", "start_s": 10.0, "duration_s": 0.5}, "t"
+    )
+    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=14.0, faults=(drop,))
     log = tmp_path / "bus.log"
-    result = run_on_bus(scenario, options(log_path=log, drops=(drop,)))
+    result = run_on_bus(scenario, options(log_path=log))
     ts, bus = result.timeseries, result.summary["bus"]
     assert bus["frames_dropped_injected"] == 50
     fallback = np.flatnonzero(ts["mcu_fallback"])
@@ -257,8 +258,12 @@ def test_bus_options_refuse_combinations_that_cannot_work():
         BusOptions(ecu="external")
     with pytest.raises(BenchSetupError, match="virtual interface"):
         BusOptions(interface="socketcan", channel="vcan0")
+    drop = parse_fault(
+        {"kind": "drop", "target": "TVAL_TORQUE_CMD", "start_s": 0.0, "duration_s": 1.0}, "t"
+    )
+    scenario = dataclasses.replace(load_scenario("short-dry"), faults=(drop,))
     with pytest.raises(BenchSetupError, match="lock-step with the internal ECU"):
-        BusOptions(realtime=True, drops=(DropWindow(0x100, 0, 1),))
+        BusLink(scenario, DB, BusOptions(realtime=True), 10_000_000)
 
 
 def test_bench_cli_default_is_the_internal_ecu_with_a_bus_log(tmp_path, capsys):

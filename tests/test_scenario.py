@@ -182,7 +182,7 @@ def test_faults_are_read_with_their_parameters(tmp_path):
         (("rate = 0.5", "rate = 0.0"), r"fault\[0\].rate = 0 drops nothing"),
         (("rate = 0.5", 'rate = "half"'), r"fault\[0\].rate = 'half' must be a number"),
         (("rate = 0.5", "jump = 3"), r"unknown key 'jump' for kind 'drop'; allowed: kind"),
-        (('target = "WHEEL_SPEEDS"', 'target = "TVAL_STATUS"'), "kind 'drop' acts on"),
+        (('target = "WHEEL_SPEEDS"', 'target = "MCU_STATUS"'), "kind 'drop' acts on"),
         (("start_s = 5.0\n", ""), r"fault\[0\].start_s is missing"),
         (("duration_s = 0.5", "duration_s = 0.0"), r"duration_s = 0.0 must be > 0"),
         (("start_s = 5.0", "start_s = 500.0"), r"fault\[0\].start_s = 500.0 is not before"),

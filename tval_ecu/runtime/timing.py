@@ -130,8 +130,8 @@ def run_timing(
         Run on the scheduler and the wall clock and measure the start lateness.
     """
     period = config.period_ns
-    start_ns = round(frames[0].timestamp * 1e9)
-    end_ns = round(frames[-1].timestamp * 1e9)
+    frame_ns = [round(m.timestamp * 1e9) for m in frames]
+    start_ns, end_ns = frame_ns[0], frame_ns[-1]
     available = (end_ns - start_ns) // period + 1
     total = available if cycles is None else min(available, warmup + cycles)
     if total <= warmup:
@@ -158,7 +158,7 @@ def run_timing(
     def one_cycle(deadline_ns: int) -> None:
         nonlocal k, n, active
         t = start_ns + n * period
-        while k < len(frames) and round(frames[k].timestamp * 1e9) <= t:
+        while k < len(frames) and frame_ns[k] <= t:
             feeder.send(frames[k])
             k += 1
         if realtime:
