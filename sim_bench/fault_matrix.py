@@ -49,10 +49,11 @@ from tval_ecu.core.messages import Mode
 NS_PER_S = 1_000_000_000
 
 #: Base scenario, run length, and the two injection windows (s): the first while the
-#: start-up learning cycle has w1 = 1 (from 1.6 s), the second once it has ended (3.2 s).
+#: start-up learning cycle has w1 = 1 (1.33-1.86 s at 1,000 particles), the second once
+#: it has ended (w1 = 0 from 2.86 s).
 BASE_SCENARIO: Final = "short-mixed"
 DURATION_S: Final = 9.5
-WINDOWS_S: Final = ((2.0, 3.0), (6.0, 7.0))
+WINDOWS_S: Final = ((1.8, 2.8), (6.0, 7.0))
 PHASES: Final = ("learning", "driver_only")
 
 #: Each kind as the matrix injects it: its [[fault]] keys besides kind and timing.

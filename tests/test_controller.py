@@ -28,6 +28,7 @@ from tval_ecu.core.controller.tuning import (
 )
 from tval_ecu.core.controller.tval import TvalPolicy, TvalState, delta_p_steps, tval_step
 from tval_ecu.core.estimator.model import LongitudinalModel
+from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.tomlfile import read_toml
 from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
 
@@ -60,7 +61,7 @@ def settle(x, rear_nm, speed=20.0):
     return x
 
 
-def act(x, w, rear_prev, increments=TUNING.increments_nm):
+def act(x, w, rear_prev, increments=TUNING.increments_nm, rollout_dtype=np.float32):
     return dcee_action(
         x,
         w,
@@ -78,6 +79,7 @@ def act(x, w, rear_prev, increments=TUNING.increments_nm):
         1000,
         TUNING.dcee_substeps,
         TUNING.horizon_steps,
+        rollout_dtype,
     )
 
 
@@ -101,6 +103,32 @@ def test_dcee_moves_the_rear_force_towards_the_peak_from_below_and_above():
     near = act(settle(x, below), w, rear_prev=below)
     assert 0.0 < near.increment_nm <= 100.0
     assert near.rear_force_n == pytest.approx(0.5 * FZ_R, rel=0.05)
+
+
+def prior_belief(speed, n=2000, seed=3):
+    """A diffuse belief: parameters from the prior box, wheels at 0..8 % slip."""
+    rng = np.random.default_rng(seed)
+    box = np.array(list(PRIOR_BOX.values()))
+    x = box[:, :1] + (box[:, 1:] - box[:, :1]) * rng.random((7, n))
+    x[0] = speed + 0.05 * rng.standard_normal(n)
+    x[1] = x[0] / VEHICLE.radius_m
+    x[2] = x[0] * (1.0 + rng.uniform(0.0, 0.08, n)) / VEHICLE.radius_m
+    return x, rng.dirichlet(np.ones(n))
+
+
+@pytest.mark.parametrize("speed", [2.0, 12.0, 30.0])
+@pytest.mark.parametrize("rear_prev", [0.0, 400.0, 900.0])
+def test_float32_rollouts_choose_what_float64_rollouts_choose(speed, rear_prev):
+    """The DCEE's rollouts run in float32 (dcee.py): same choice, same predictions."""
+    x, w = prior_belief(speed)
+    fast = act(x, w, rear_prev)
+    exact = act(x, w, rear_prev, rollout_dtype=np.float64)
+    assert fast.increment_nm == exact.increment_nm
+    np.testing.assert_allclose(fast.costs_n, exact.costs_n, rtol=1e-4, atol=1e-3)
+    assert fast.rear_force_n == pytest.approx(exact.rear_force_n, rel=1e-4, abs=1e-3)
+    assert fast.speed_m_s == pytest.approx(exact.speed_m_s, abs=1e-5)
+    assert fast.s2_pred_n2 == pytest.approx(exact.s2_pred_n2, rel=1e-3)
+    assert fast.s2_now_n2 == exact.s2_now_n2
 
 
 def test_dcee_tie_keeps_the_torque_and_limits_hold():

@@ -197,7 +197,8 @@ def _on_a_terminal(args):
 
 
 def test_progress_bar_shows_simulated_time_and_the_ecu_mode_unless_quiet(tmp_path):
-    args = ["run", "--scenario", "short-mixed", "--duration", "3", "--particles", "300"]
+    # Long enough (about 2 s here) for tqdm's 0.5 s refresh to draw the bar at least once.
+    args = ["run", "--scenario", "short-mixed", "--duration", "3", "--particles", "5000"]
     args += ["--out", str(tmp_path / "o"), "--no-plots"]
     shown = _on_a_terminal(args)
     bars = [line for line in shown.splitlines() if "tick/s" in line]

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.controller.dcee import dcee_action
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.controller.tval import TvalDecision, TvalPolicy, TvalState, tval_step
 from tval_ecu.core.estimator.filter import Estimate, EstimatorParams, Measurements, ParticleFilter
@@ -67,7 +68,7 @@ from tval_ecu.core.messages import (
     TvalSafety,
     TvalStatus,
 )
-from tval_ecu.core.tyre import slip_ratio
+from tval_ecu.core.tyre import mu_particles, slip_ratio
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 NS_PER_S = 1_000_000_000
@@ -166,6 +167,31 @@ class EcuState:
         # SFC64: the fastest of numpy's bit generators for the ~3 N normals per step.
         rng = np.random.Generator(np.random.SFC64(params.estimator_seed))
         return cls(filter=ParticleFilter(model, params.estimator, rng))
+
+
+def warm_up_kernels(vehicle: VehicleParams) -> None:
+    """Run every compiled kernel of the core once, on 64 particles.
+
+    The kernels (:mod:`tval_ecu.core.jit`) are compiled, or loaded from numba's cache, at
+    their first call; that takes 10 ms (cached) to seconds (not), so the application
+    calls this before its first cycle. It goes through the same code paths as a cycle
+    (a filter step that resamples, a DCEE choice, the friction at a slip), so every
+    kernel is called with the argument types the cycle uses.
+    """
+    model = LongitudinalModel(vehicle)
+    params = EstimatorParams(n_particles=64, resample_threshold=1.0)
+    pf = ParticleFilter(model, params, np.random.Generator(np.random.SFC64(0)))
+    speed_m_s = 10.0
+    omega = speed_m_s / vehicle.radius_m
+    meas = Measurements(speed_m_s, (omega, omega, omega, omega))
+    pf.initialise(meas)
+    pf.step(meas, 0.0, 0.0, 0.01, None)
+    fz_f, fz_r = model.wheel_loads_n(0.0)
+    dcee_action(
+        pf.particles, pf.weights, model, 0.0, 0.0, fz_f, fz_r, 0.02, 0.01,
+        (0.0, 1.0, -1.0), (-100.0, 100.0), 10.0, 0.5, 16, 2, 1,
+    )  # fmt: skip
+    mu_particles(0.1, *pf.particles[3:7])
 
 
 def _towards(current: Torques, target: Torques, step_nm: float) -> Torques:

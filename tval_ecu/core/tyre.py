@@ -20,6 +20,8 @@ from typing import NamedTuple
 import numpy as np
 import numpy.typing as npt
 
+from tval_ecu.core import jit
+
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = float | npt.NDArray[np.floating]
 
@@ -91,6 +93,62 @@ def mu_and_slope(
     mu_value = np.multiply(D, np.sin(c_atan))
     slope = np.multiply(D, np.cos(c_atan)) * np.divide(C, 1.0 + phi * phi) * dphi
     return np.asarray(mu_value), np.asarray(slope)
+
+
+@jit.inline
+def mu_and_slope_1(
+    kappa: float, B: float, C: float, D: float, E: float, c: jit.Real
+) -> tuple[float, float]:
+    r"""Compiled scalar :func:`mu_and_slope` for the ECU's kernels (:mod:`.jit`).
+
+    The same equations, with :func:`.jit.atan_and_slope` and :func:`.jit.sin_cos`, in the
+    floating-point type of ``c`` (mu and its slope within 1e-9 of numpy's in float64 for
+    the prior's parameters; ``tests/test_jit.py``).
+    """
+    bk = B * kappa
+    atan_bk, d_atan_bk = jit.atan_and_slope(bk, c)
+    phi = bk - E * (bk - atan_bk)
+    dphi = B * (c.one - E + E * d_atan_bk)
+    atan_phi, d_atan_phi = jit.atan_and_slope(phi, c)
+    s, co = jit.sin_cos(C * atan_phi, c)
+    return D * s, D * co * C * d_atan_phi * dphi
+
+
+@jit.kernel
+def _mu_kernel(
+    kappa: FloatArray, B: FloatArray, C: FloatArray, D: FloatArray, E: FloatArray, out: FloatArray
+) -> None:
+    for i in range(out.shape[0]):
+        out[i] = mu_and_slope_1(kappa[i], B[i], C[i], D[i], E[i], jit.F64)[0]
+
+
+def mu_particles(
+    kappa: float | FloatArray, B: FloatArray, C: FloatArray, D: FloatArray, E: FloatArray
+) -> FloatArray:
+    """:func:`mu` of one parameter set per particle, compiled (:func:`mu_and_slope_1`).
+
+    Parameters
+    ----------
+    kappa
+        Slip ratio (-): one value, or one per particle.
+    B, C, D, E
+        (N,) Magic Formula factors of the particles.
+
+    Returns
+    -------
+    numpy.ndarray
+        (N,) mu (-).
+    """
+    n = B.shape[0]
+
+    def column(a: float | FloatArray) -> FloatArray:
+        if isinstance(a, np.ndarray) and a.shape == (n,) and a.dtype == np.float64:
+            return np.ascontiguousarray(a)
+        return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)))
+
+    out = np.empty(n)
+    _mu_kernel(column(kappa), column(B), column(C), column(D), column(E), out)
+    return out
 
 
 def dmu_dkappa(

@@ -35,7 +35,7 @@ from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
 from tval_ecu.config import EcuConfig
 from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth, RxStatus
-from tval_ecu.core.step import EcuState, ecu_step
+from tval_ecu.core.step import EcuState, ecu_step, warm_up_kernels
 from tval_ecu.runtime.clock import Clock
 from tval_ecu.runtime.memory import keep_heap
 
@@ -145,6 +145,7 @@ class EcuApp:
 
     def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
         keep_heap()  # once per process: no page faults on the cycle's temporaries
+        warm_up_kernels(config.step.vehicle)  # no cycle compiles or loads a kernel
         self.db = db
         self.config = config
         self.bus = bus

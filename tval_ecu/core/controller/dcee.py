@@ -30,6 +30,13 @@ F_{z,r}^2` on the same particles. An action that separates the particles (the re
 near the peak of some of them) predicts a smaller variance; one in the linear region of
 every particle predicts none.
 
+The candidates' rollouts run in float32 (the estimator's own belief stays in float64):
+they are only compared with each other and with the belief's peak force, never kept,
+and the model step costs half as much (0.09 vs 0.18 ms for 7,000 particles here).
+Over seven steps the predicted rear slip differs from a float64 rollout by 2.6e-7
+(p99) and the friction by under 5e-6; ``tests/test_controller.py`` checks that the
+choice and the predicted variance are those of float64 rollouts.
+
 Two choices the paper leaves open, measured in ``docs/controller.md``:
 
 - **Subsample**: the candidates are evaluated on a strided subsample of the belief
@@ -52,12 +59,13 @@ Two choices the paper leaves open, measured in ``docs/controller.md``:
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import mu, slip_ratio
+from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
+from tval_ecu.core.tyre import mu_particles, slip_ratio
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -117,6 +125,7 @@ def dcee_action(
     n_sub: int,
     substeps: int,
     horizon_steps: int,
+    rollout_dtype: type[np.floating[Any]] = np.float32,
 ) -> DceeResult:
     """Choose the rear torque increment (module docstring).
 
@@ -151,6 +160,8 @@ def dcee_action(
         Subsample size.
     substeps, horizon_steps
         Model steps in the first cycle, and in the rest of the horizon.
+    rollout_dtype
+        Floating-point type of the candidates' rollouts (module docstring).
     """
     sub, w = subsample(particles, weights, n_sub)
     m = sub.shape[1]
@@ -158,21 +169,23 @@ def dcee_action(
     step_lo, step_hi = rear_prev_nm - max_step_nm, rear_prev_nm + max_step_nm
     cands = np.clip(rear_prev_nm + np.asarray(increments_nm), max(lo, step_lo), min(hi, step_hi))
     k = cands.size
-    x = np.tile(sub, (1, k))
-    rear = np.repeat(cands, m)
+    # The rollouts in float32 (module docstring): the candidates are compared, not kept.
+    x = np.tile(sub.astype(rollout_dtype), (1, k))
+    rear = np.repeat(cands.astype(rollout_dtype), m)
     # The first cycle in fine sub-steps, the rest of the horizon in a few long, linearly
     # implicit steps (stable, and exact at the wheel's equilibrium).
+    pred = PredictOutput(*(np.empty(k * m, dtype=rollout_dtype) for _ in range(3)))
     h = period_s / substeps
     for _ in range(substeps):
-        model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, h)
+        model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, h, pred)
     rest = horizon_s - period_s
     if rest > 0.0 and horizon_steps > 0:
         for _ in range(horizon_steps):
-            model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, rest / horizon_steps)
+            model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, rest / horizon_steps, pred)
     observed = x[1:3]
-    B, C, D, E = x[3], x[4], x[5], x[6]
+    D = x[5]
     kappa_r = slip_ratio(x[2], x[0], model.radius_m)
-    force = mu(kappa_r, B, C, D, E) * fz_rear_n
+    force = mu_particles(kappa_r, x[3], x[4], D, x[6]) * fz_rear_n
     err = np.abs(force - D * fz_rear_n)
     finite = np.isfinite(err)
     if not finite.all():

@@ -75,7 +75,7 @@ from tval_ecu.core.controller.regulation import (
 )
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_particles
 from tval_ecu.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -252,7 +252,7 @@ def tval_step(
         # flat part of the curve the slip's noise hardly matters), without the
         # estimator's one-cycle lag; the front wheel answers it at once.
         b, c, d, e = particles[3], particles[4], particles[5], particles[6]
-        present_n = float(weights @ mu(rear_slip, b, c, d, e)) * fz_rear_n
+        present_n = float(weights @ mu_particles(rear_slip, b, c, d, e)) * fz_rear_n
         grip_n = SPIN_CUT * min(abs(present_n), max(peak_mu, 0.0) * fz_rear_n)
         if not math.isfinite(grip_n):
             grip_n = 0.0

@@ -49,9 +49,11 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from tval_ecu.core.estimator.model import LongitudinalModel
+from tval_ecu.core import jit
+from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
 from tval_ecu.core.estimator.smc import (
     effective_sample_size,
+    gather_columns,
     kernel_bandwidth,
     metropolis_hastings,
     normalized_weights,
@@ -60,16 +62,23 @@ from tval_ecu.core.estimator.smc import (
     weighted_mean_cov,
     weighted_mean_var,
 )
+from tval_ecu.core.noise import standard_normal
 from tval_ecu.core.prior import PRIOR_BOX
 
 FloatArray = npt.NDArray[np.float64]
 
 N_DIMS = 7
-STATE_ROWS = slice(0, 3)
+N_STATES = 3
+STATE_ROWS = slice(0, N_STATES)
 PARAM_ROWS = slice(3, 7)
 #: Row of D in the particle array.
 D_ROW = 5
 _BOX = np.array(list(PRIOR_BOX.values()))  # (7, 2): low, high per dimension
+#: Bounds of the likelihood's finiteness check (every row finite) and of the
+#: Metropolis-Hastings target (the states finite, the parameters inside the prior box).
+_ANY_LOW, _ANY_HIGH = np.full(N_DIMS, -np.inf), np.full(N_DIMS, np.inf)
+_MOVE_LOW = np.concatenate([_ANY_LOW[STATE_ROWS], _BOX[PARAM_ROWS, 0]])
+_MOVE_HIGH = np.concatenate([_ANY_HIGH[STATE_ROWS], _BOX[PARAM_ROWS, 1]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -174,6 +183,9 @@ class ParticleFilter:
         self.theta0 = np.empty((4, n))
         self.initialised = False
         self._weights = np.full(n, 1.0 / n)
+        self._pred = PredictOutput(np.empty(n), np.empty(n), np.empty(n))
+        self._eps = np.empty((N_DIMS, n))  # normal draws
+        self._scratch = np.empty((N_DIMS, n))
         self.counters = FilterCounters()
         self.bandwidth = kernel_bandwidth(n, N_DIMS)
         self._shrink = math.sqrt(1.0 - self.bandwidth * self.bandwidth)
@@ -200,7 +212,7 @@ class ParticleFilter:
         self.particles[:] = lo + (hi - lo) * self.rng.random((N_DIMS, n))
         self.theta0[:] = self.particles[PARAM_ROWS]
         self._states_from(meas, only_outside_box=True)
-        self.log_weights[:] = 0.0
+        self._reset_weights()
         self.initialised = True
         self._gated_steps = 0
 
@@ -226,14 +238,18 @@ class ParticleFilter:
         """Parameters back to their initial draws, states around the measurements."""
         self.particles[PARAM_ROWS] = self.theta0
         self._states_from(meas, only_outside_box=False)
-        self.log_weights[:] = 0.0
+        self._reset_weights()
         self._gated_steps = 0
         self.counters.reinits += 1
+
+    def _reset_weights(self) -> None:
+        self.log_weights[:] = 0.0
+        self._weights = np.full(self.params.n_particles, 1.0 / self.params.n_particles)
 
     def retrogressive_reset(self) -> None:
         r"""Paper Algorithm retro: :math:`\Theta^i \gets \Theta^i_0`, :math:`w^i \gets w^i_0`."""
         self.particles[PARAM_ROWS] = self.theta0
-        self.log_weights[:] = 0.0
+        self._reset_weights()
         self.counters.retro_resets += 1
 
     # -- one cycle ----------------------------------------------------------------------
@@ -298,21 +314,20 @@ class ParticleFilter:
                 retro = True
             self._rain_state = rain_state
 
-        weights = normalized_weights(self.log_weights)
+        # The previous step's normalised weights (uniform after a reset).
+        weights = self._weights
         fz_f, fz_r = self.model.wheel_loads_n(self._accel_m_s2)
-        pred = self.model.predict(x, torque_front_nm, torque_rear_nm, fz_f, fz_r, dt_s)
-        if p.process_sd_v_m_s > 0.0:
-            x[0] += p.process_sd_v_m_s * self.rng.standard_normal(n)
-        if p.process_sd_omega_rad_s > 0.0:
-            x[1:3] += p.process_sd_omega_rad_s * self.rng.standard_normal((2, n))
+        pred = self.model.predict(x, torque_front_nm, torque_rear_nm, fz_f, fz_r, dt_s, self._pred)
+        if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
+            eps = standard_normal(self.rng, self._eps[STATE_ROWS])
+            eps[0] *= p.process_sd_v_m_s
+            eps[1:3] *= p.process_sd_omega_rad_s
+            x[STATE_ROWS] += eps
 
         items, rejected = self._gate(meas, weights)
         used = len(items)
-        ll = log_likelihood(x, items)
+        ll = log_likelihood(x, items, _ANY_LOW, _ANY_HIGH)  # -inf where not finite
         c.rejected_measurements += rejected
-        finite = np.isfinite(x[STATE_ROWS]).all(axis=0)
-        if not finite.all():
-            ll[~finite] = -np.inf
         reinit = False
         if rejected and not used:
             self._gated_steps += 1
@@ -333,7 +348,8 @@ class ParticleFilter:
         if not reinit and ess < p.resample_threshold * n:
             mean_before, cov = weighted_mean_cov(x, weights)
             idx = systematic_resample(weights, self.rng)
-            x[:] = x[:, idx]
+            gather_columns(x, idx, self._scratch)
+            x[:] = self._scratch
             ll = ll[idx]
             mu_f, mu_r, accel = mu_f[idx], mu_r[idx], accel[idx]
             chol = regularization_factor(cov, self._floor_sd, self.bandwidth)
@@ -344,20 +360,15 @@ class ParticleFilter:
             # region, would make the belief diffuse between road changes).
             # Only the parameters are shrunk: the states move with the car and have their
             # own process noise.
-            a = self._shrink
-            proposal = x + chol @ self.rng.standard_normal((N_DIMS, n))
-            proposal[PARAM_ROWS] -= (1.0 - a) * (x[PARAM_ROWS] - mean_before[PARAM_ROWS, None])
-            ll_prop = log_likelihood(proposal, items)
-            inside = (
-                (proposal[PARAM_ROWS] >= _BOX[PARAM_ROWS, 0:1])
-                & (proposal[PARAM_ROWS] <= _BOX[PARAM_ROWS, 1:2])
-            ).all(axis=0)
-            ll_prop[~inside] = -np.inf
+            eps = standard_normal(self.rng, self._eps)
+            proposal = np.matmul(chol, eps, out=self._scratch)
+            _add_centres(x, mean_before, 1.0 - self._shrink, proposal)
+            ll_prop = log_likelihood(proposal, items, _MOVE_LOW, _MOVE_HIGH)
             accepted = metropolis_hastings(x, proposal, ll, ll_prop, self.rng)
             c.mh_accepted += int(accepted.sum())
             c.mh_proposed += n
-            self.log_weights[:] = 0.0
-            weights = np.full(n, 1.0 / n)
+            self._reset_weights()
+            weights = self._weights
             c.resamples += 1
             resampled = True
 
@@ -389,13 +400,59 @@ _Item = tuple[int, float, float]
 """A measurement: particle row it observes, value, noise variance."""
 
 
-def log_likelihood(states: FloatArray, items: list[_Item]) -> FloatArray:
+@jit.kernel
+def _add_centres(x: FloatArray, mean: FloatArray, shrink: float, out: FloatArray) -> None:
+    r"""Add the kernel centres to the jitter ``out`` (:math:`L\varepsilon`) in place.
+
+    States :math:`x`, parameters shrunk towards the mean,
+    :math:`x_\Theta - (1 - a)(x_\Theta - \bar x_\Theta)` (module docstring).
+    """
+    for row in range(x.shape[0]):
+        s = shrink if row >= N_STATES else 0.0
+        m = mean[row]
+        for i in range(x.shape[1]):
+            out[row, i] += x[row, i] - s * (x[row, i] - m)
+
+
+def log_likelihood(
+    states: FloatArray, items: list[_Item], low: FloatArray, high: FloatArray
+) -> FloatArray:
     r"""Gaussian log-likelihood of measurements of the state rows, up to a constant.
 
     .. math:: \log p(y \mid x^i) = -\sum_j \frac{(y_j - x^i_{r(j)})^2}{2 r_j}
+
+    A particle with any row outside the open interval (``low``, ``high``) of that row
+    (one bound per row; with infinite bounds: any non-finite value) gets :math:`-\infty`.
     """
-    ll = np.zeros(states.shape[1])
-    for row, y, r in items:
-        d = states[row] - y
-        ll -= (0.5 / r) * d * d
-    return ll
+    rows = np.array([row for row, _, _ in items], dtype=np.intp)
+    values = np.array([y for _, y, _ in items], dtype=np.float64)
+    scales = np.array([0.5 / r for _, _, r in items], dtype=np.float64)
+    out = np.empty(states.shape[1])
+    _log_likelihood_kernel(states, rows, values, scales, low, high, out)
+    return out
+
+
+@jit.kernel
+def _log_likelihood_kernel(
+    x: FloatArray,
+    rows: npt.NDArray[np.intp],
+    values: FloatArray,
+    scales: FloatArray,
+    low: FloatArray,
+    high: FloatArray,
+    out: FloatArray,
+) -> None:
+    # One vectorised pass per measurement and per row of the bounds check.
+    n = x.shape[1]
+    for i in range(n):
+        out[i] = 0.0
+    for k in range(rows.shape[0]):
+        row, y, c = rows[k], values[k], scales[k]
+        for i in range(n):
+            d = x[row, i] - y
+            out[i] -= c * d * d
+    for row in range(x.shape[0]):
+        lo, hi = low[row], high[row]
+        for i in range(n):
+            if not (lo < x[row, i] < hi):
+                out[i] = -np.inf

@@ -23,8 +23,9 @@ particles' body accelerations),
 
 Step: the paper's forward Euler is unstable at the ECU's 10 ms period (the wheel's time
 constant :math:`I_w v / (R^2 F_z \mu')` is about 2.5 ms at 20 m/s on dry road, 60 us at
-0.5 m/s), so the step is linearly implicit (Rosenbrock-Euler / W-method); the Magic Formula is
-evaluated in float32 (mu to within 1e-6, six times faster), everything else in float64:
+0.5 m/s), so the step is linearly implicit (Rosenbrock-Euler / W-method), in float64, one
+compiled loop over the particles (:mod:`tval_ecu.core.jit`, with the Magic Formula of
+:func:`~tval_ecu.core.tyre.mu_and_slope_1`):
 
 .. math::
 
@@ -47,7 +48,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope
+from tval_ecu.core import jit
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_1
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -93,90 +95,278 @@ class LongitudinalModel:
     def predict(
         self,
         particles: FloatArray,
-        torque_front_nm: float | FloatArray,
+        torque_front_nm: float,
         torque_rear_nm: float | FloatArray,
         fz_front_n: float,
         fz_rear_n: float,
         dt_s: float,
+        out: PredictOutput | None = None,
     ) -> PredictOutput:
         """Advance the states of ``particles`` (7, N) in place by one step of ``dt_s``.
 
-        Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read).
-        The torques are scalars or one value per particle (the DCEE's candidates).
-        Returns the friction each particle used over the step and its body acceleration.
+        Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read);
+        ``particles`` must be C-contiguous, float64 (the estimator) or float32 (the DCEE's
+        rollouts, :mod:`tval_ecu.core.controller.dcee`); the step is computed in that
+        type. The rear torque is a scalar or one value per particle (the DCEE's
+        candidates). Returns the friction each particle used over the step and its body
+        acceleration, in ``out`` where given (preallocated (N,) buffers of the same
+        type), else in new arrays.
         """
-        v, wf, wr = particles[0], particles[1], particles[2]
-        # The Magic Formula in float32: its transcendental functions are about 6 times
-        # faster than in float64 here, and mu differs by less than 1e-6.
-        B, C, D, E = particles[3:7].astype(np.float32)
-        R = self.radius_m
-        m = self.mass_kg
-        iw = self.inertia_kg_m2
-        floor = SLIP_SPEED_FLOOR_M_S
+        if not particles.flags.c_contiguous or particles.shape[0] != 7:
+            raise ValueError("particles must be a C-contiguous (7, N) array")
+        c = jit.real_of(particles.dtype)
+        real = particles.dtype.type
+        n = particles.shape[1]
+        if out is None:
+            out = PredictOutput(*(np.empty(n, dtype=particles.dtype) for _ in range(3)))
+        if isinstance(torque_rear_nm, np.ndarray):
+            if torque_rear_nm.shape != (n,) or not torque_rear_nm.flags.c_contiguous:
+                raise ValueError("torque_rear_nm must be a scalar or a contiguous (N,) array")
+            rear = torque_rear_nm.astype(particles.dtype, copy=False)
+        else:
+            rear = np.full(n, torque_rear_nm, dtype=particles.dtype)
+        kernel = _predict_f64 if c is jit.F64 else _predict_f32
+        kernel(
+            particles,
+            real(torque_front_nm),
+            rear,
+            real(fz_front_n),
+            real(fz_rear_n),
+            real(dt_s),
+            real(self.radius_m),
+            real(self.mass_kg),
+            real(self.inertia_kg_m2),
+            real(self.drag_k),
+            real(self.rolling),
+            out.mu_front,
+            out.mu_rear,
+            out.accel_m_s2,
+            real(SLIP_SPEED_FLOOR_M_S),
+            real(_SMALL_SLIP),
+        )
+        return out
 
-        av = np.abs(v)
-        den = np.maximum(av, floor)
-        inv_den = 1.0 / den
-        above = av > floor
+
+#: Slip below which the chord mu / kappa is taken as its limit B C D.
+_SMALL_SLIP = 1e-9
+
+
+@jit.inline
+def _solve(
+    slope_f: float,
+    slope_r: float,
+    fz_f: float,
+    fz_r: float,
+    dk_dv_f: float,
+    dk_dv_r: float,
+    r_inv_den: float,
+    hf_v: float,
+    hf_wf: float,
+    hf_wr: float,
+    d_drag: float,
+    h: float,
+    R: float,
+    m: float,
+    iw: float,
+    c: jit.Real,
+) -> tuple[float, float, float]:
+    r"""The step's linear system :math:`(I - h J)\,\Delta x = h f` in closed form.
+
+    J is arrow-shaped: :math:`J_{12} = 2 b_f / m`, :math:`J_{21} = -R a_f / I_w`,
+    :math:`J_{22} = -R b_f / I_w` (rear alike), with :math:`a = dF/dv = F_z \mu' d\kappa/dv
+    \le 0` and :math:`b = dF/d\omega = F_z \mu' R / \max(|v|, v_{min}) \ge 0`; the
+    wheel rows are eliminated into the body row.
+    """
+    g_f = fz_f * slope_f
+    g_r = fz_r * slope_r
+    a_f = g_f * dk_dv_f
+    a_r = g_r * dk_dv_r
+    b_f = g_f * r_inv_den
+    b_r = g_r * r_inv_den
+    dfw = c.one + (h * R / iw) * b_f
+    drw = c.one + (h * R / iw) * b_r
+    c12f = (h * c.two / m) * b_f
+    c12r = (h * c.two / m) * b_r
+    c21f = (-h * R / iw) * a_f
+    c21r = (-h * R / iw) * a_r
+    # The body row after eliminating the wheels, multiplied through by dfw drw:
+    # lhs dv = rhs with lhs = (1 - 2h(a_f + a_r)/m + d_drag) dfw drw - c12f c21f drw
+    # - c12r c21r dfw. One division gives 1/lhs, 1/dfw and 1/drw (all three >= 1: the
+    # unscaled lhs is 1 + d_drag plus non-negative terms).
+    dd = dfw * drw
+    lhs = (
+        (c.one - (h * c.two / m) * (a_f + a_r) + d_drag) * dd
+        - c12f * c21f * drw
+        - c12r * c21r * dfw
+    )
+    rhs = hf_v * dd + c12f * hf_wf * drw + c12r * hf_wr * dfw
+    q = c.one / (lhs * dd)
+    dv = rhs * (q * dd)
+    inv_dfw = q * lhs * drw
+    inv_drw = q * lhs * dfw
+    return dv, (hf_wf + c21f * dv) * inv_dfw, (hf_wr + c21r * dv) * inv_drw
+
+
+@jit.kernel
+def _predict_f64(
+    x: FloatArray,
+    torque_front_nm: float,
+    torque_rear_nm: FloatArray,
+    fz_f: float,
+    fz_r: float,
+    h: float,
+    R: float,
+    m: float,
+    iw: float,
+    drag_k: float,
+    rolling: float,
+    mu_f_out: FloatArray,
+    mu_r_out: FloatArray,
+    accel_out: FloatArray,
+    floor: float,
+    small_slip: float,
+) -> None:
+    """:func:`_predict_loop` in float64, its constants folded into the code."""
+    _predict_loop(
+        x,
+        torque_front_nm,
+        torque_rear_nm,
+        fz_f,
+        fz_r,
+        h,
+        R,
+        m,
+        iw,
+        drag_k,
+        rolling,
+        mu_f_out,
+        mu_r_out,
+        accel_out,
+        floor,
+        small_slip,
+        jit.F64,
+    )
+
+
+@jit.kernel
+def _predict_f32(
+    x: FloatArray,
+    torque_front_nm: float,
+    torque_rear_nm: FloatArray,
+    fz_f: float,
+    fz_r: float,
+    h: float,
+    R: float,
+    m: float,
+    iw: float,
+    drag_k: float,
+    rolling: float,
+    mu_f_out: FloatArray,
+    mu_r_out: FloatArray,
+    accel_out: FloatArray,
+    floor: float,
+    small_slip: float,
+) -> None:
+    """:func:`_predict_loop` in float32, its constants folded into the code."""
+    _predict_loop(
+        x,
+        torque_front_nm,
+        torque_rear_nm,
+        fz_f,
+        fz_r,
+        h,
+        R,
+        m,
+        iw,
+        drag_k,
+        rolling,
+        mu_f_out,
+        mu_r_out,
+        accel_out,
+        floor,
+        small_slip,
+        jit.F32,
+    )
+
+
+@jit.inline
+def _predict_loop(
+    x: FloatArray,
+    torque_front_nm: float,
+    torque_rear_nm: FloatArray,
+    fz_f: float,
+    fz_r: float,
+    h: float,
+    R: float,
+    m: float,
+    iw: float,
+    drag_k: float,
+    rolling: float,
+    mu_f_out: FloatArray,
+    mu_r_out: FloatArray,
+    accel_out: FloatArray,
+    floor: float,
+    small_slip: float,
+    c: jit.Real,
+) -> None:
+    """One linearly implicit step of every particle (module docstring), in place."""
+    roll_f = rolling * R * fz_f
+    roll_r = rolling * R * fz_r
+    for i in range(x.shape[1]):
+        v, wf, wr = x[0, i], x[1, i], x[2, i]
+        B, C, D, E = x[3, i], x[4, i], x[5, i], x[6, i]
+        av = abs(v)
+        inv_den = c.one / max(av, floor)
         kappa_f = (wf * R - v) * inv_den
         kappa_r = (wr * R - v) * inv_den
-        mu_f, s_f = mu_and_slope(kappa_f.astype(np.float32), B, C, D, E)
-        mu_r, s_r = mu_and_slope(kappa_r.astype(np.float32), B, C, D, E)
-        force_f = mu_f * fz_front_n
-        force_r = mu_r * fz_rear_n
-        drag = self.drag_k * v * av
-        h = dt_s
-        f_v = (2.0 * (force_f + force_r) - drag) / m
+        mu_f, s_f = mu_and_slope_1(kappa_f, B, C, D, E, c)
+        mu_r, s_r = mu_and_slope_1(kappa_r, B, C, D, E, c)
+        force_f = mu_f * fz_f
+        force_r = mu_r * fz_r
+        f_v = (c.two * (force_f + force_r) - drag_k * v * av) / m
         hf_v = h * f_v
-        hf_wf = h * (torque_front_nm - R * force_f - self.rolling * R * fz_front_n) / iw
-        hf_wr = h * (torque_rear_nm - R * force_r - self.rolling * R * fz_rear_n) / iw
+        hf_wf = h * (torque_front_nm - R * force_f - roll_f) / iw
+        hf_wr = h * (torque_rear_nm[i] - R * force_r - roll_r) / iw
         # d kappa / d v: -omega R / v^2 above the floor, -1 / floor below it.
-        dk_dv_f = np.where(above, -wf * R * inv_den * inv_den, -inv_den)
-        dk_dv_r = np.where(above, -wr * R * inv_den * inv_den, -inv_den)
-        d_drag = h * 2.0 * self.drag_k * av / m
-
-        def solve(
-            slope_f: FloatArray, slope_r: FloatArray
-        ) -> tuple[FloatArray, FloatArray, FloatArray]:
-            # (I - h J) dx = h f with the arrow-shaped J, eliminated in closed form:
-            # J12 = 2 b_f / m, J21 = -R a_f / I, J22 = -R b_f / I (rear alike), with
-            # a = dF/dv = Fz s dkappa/dv <= 0 and b = dF/domega = Fz s R / den >= 0.
-            g_f = fz_front_n * slope_f
-            g_r = fz_rear_n * slope_r
-            a_f, a_r = g_f * dk_dv_f, g_r * dk_dv_r
-            b_f, b_r = g_f * (R * inv_den), g_r * (R * inv_den)
-            dfw = 1.0 + (h * R / iw) * b_f
-            drw = 1.0 + (h * R / iw) * b_r
-            c12f, c12r = (h * 2.0 / m) * b_f, (h * 2.0 / m) * b_r
-            c21f, c21r = (-h * R / iw) * a_f, (-h * R / iw) * a_r
-            lhs = 1.0 - (h * 2.0 / m) * (a_f + a_r) + d_drag
-            lhs -= c12f * c21f / dfw + c12r * c21r / drw
-            dv = (hf_v + c12f * hf_wf / dfw + c12r * hf_wr / drw) / lhs
-            return dv, (hf_wf + c21f * dv) / dfw, (hf_wr + c21r * dv) / drw
-
-        # First with the tangent slope's stable part (exact for small steps, and right
-        # when a wheel is being loaded towards and past its peak).
-        np.maximum(s_f, 0.0, out=s_f)
-        np.maximum(s_r, 0.0, out=s_r)
-        dv, dwf, dwr = solve(s_f, s_r)
-        # A wheel being unloaded (|slip| falling, or slip crossing zero) would overshoot
-        # its equilibrium with the tangent, which underestimates the chord of the concave
-        # curve: there use the chord from the origin, mu / kappa (B C D at zero slip),
-        # which bounds it.
-        new_inv = 1.0 / np.maximum(np.abs(v + dv), floor)
+        above = av > floor
+        dk_dv_f = -wf * R * inv_den * inv_den if above else -inv_den
+        dk_dv_r = -wr * R * inv_den * inv_den if above else -inv_den
+        d_drag = h * c.two * drag_k * av / m
+        # First with the tangent slope's stable part (exact for small steps, and
+        # right when a wheel is being loaded towards and past its peak).
+        s_f = max(s_f, c.zero)
+        s_r = max(s_r, c.zero)
+        dv, dwf, dwr = _solve(
+            s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
+            d_drag, h, R, m, iw, c,
+        )  # fmt: skip
+        # A wheel being unloaded (|slip| falling, or slip crossing zero) would
+        # overshoot its equilibrium with the tangent, which underestimates the chord
+        # of the concave curve: there use the chord from the origin, mu / kappa
+        # (B C D at zero slip), which bounds it.
+        bcd = B * C * D
+        small_f = abs(kappa_f) < small_slip
+        small_r = abs(kappa_r) < small_slip
+        kf = c.one if small_f else kappa_f
+        kr = c.one if small_r else kappa_r
+        # One division for the new slip's denominator and both chords.
+        new_den = max(abs(v + dv), floor)
+        q_all = c.one / (new_den * kf * kr)
+        new_inv = q_all * kf * kr
+        q = q_all * new_den  # 1 / (kf kr)
         new_f = ((wf + dwf) * R - v - dv) * new_inv
         new_r = ((wr + dwr) * R - v - dv) * new_inv
-        unload_f = new_f * kappa_f < kappa_f * kappa_f
-        unload_r = new_r * kappa_r < kappa_r * kappa_r
-        if unload_f.any() or unload_r.any():
-            bcd = B * C * D
-            small_f, small_r = np.abs(kappa_f) < 1e-9, np.abs(kappa_r) < 1e-9
-            chord_f = np.where(small_f, bcd, mu_f / np.where(small_f, 1.0, kappa_f))
-            chord_r = np.where(small_r, bcd, mu_r / np.where(small_r, 1.0, kappa_r))
-            s_f = np.where(unload_f, np.maximum(s_f, chord_f), s_f)
-            s_r = np.where(unload_r, np.maximum(s_r, chord_r), s_r)
-            dv, dwf, dwr = solve(s_f, s_r)
-        particles[0] += dv
-        particles[1] += dwf
-        particles[2] += dwr
-        return PredictOutput(mu_f, mu_r, f_v)
+        if new_f * kappa_f < kappa_f * kappa_f:
+            s_f = max(s_f, bcd if small_f else mu_f * q * kr)
+        if new_r * kappa_r < kappa_r * kappa_r:
+            s_r = max(s_r, bcd if small_r else mu_r * q * kf)
+        dv, dwf, dwr = _solve(
+            s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
+            d_drag, h, R, m, iw, c,
+        )  # fmt: skip
+        x[0, i] = v + dv
+        x[1, i] = wf + dwf
+        x[2, i] = wr + dwr
+        mu_f_out[i] = mu_f
+        mu_r_out[i] = mu_r
+        accel_out[i] = f_v

@@ -1,0 +1,121 @@
+"""The compiled kernels' elementary functions and Magic Formula against numpy."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from tval_ecu.core import jit
+from tval_ecu.core.prior import PRIOR_BOX
+from tval_ecu.core.tyre import mu, mu_and_slope, mu_and_slope_1, mu_particles
+
+
+@jit.kernel
+def _atan_many(x, out_atan, out_slope):
+    for i in range(x.shape[0]):
+        out_atan[i], out_slope[i] = jit.atan_and_slope(x[i], jit.F64)
+
+
+@jit.kernel
+def _sin_cos_many(y, out_sin, out_cos):
+    for i in range(y.shape[0]):
+        out_sin[i], out_cos[i] = jit.sin_cos(y[i], jit.F64)
+
+
+@jit.kernel
+def _mf_many(kappa, B, C, D, E, out_mu, out_slope):
+    for i in range(kappa.shape[0]):
+        out_mu[i], out_slope[i] = mu_and_slope_1(kappa[i], B[i], C[i], D[i], E[i], jit.F64)
+
+
+def test_arctangent_and_its_derivative_on_the_whole_line():
+    x = np.concatenate(
+        [np.linspace(-3.0, 3.0, 60_001), np.geomspace(1e-12, 1e12, 5_001), [0.0, 1.0, -1.0]]
+    )
+    x = np.concatenate([x, -x])
+    a, s = np.empty_like(x), np.empty_like(x)
+    _atan_many(x, a, s)
+    assert np.max(np.abs(a - np.arctan(x))) < 1e-10
+    np.testing.assert_allclose(s, 1.0 / (1.0 + x * x), rtol=1e-14)
+    assert np.all(np.sign(a) == np.sign(x))  # odd, exact at 0
+
+
+def test_sine_and_cosine_on_minus_pi_to_pi():
+    y = np.linspace(-np.pi, np.pi, 200_001)
+    s, c = np.empty_like(y), np.empty_like(y)
+    _sin_cos_many(y, s, c)
+    assert np.max(np.abs(s - np.sin(y))) < 1e-12
+    assert np.max(np.abs(c - np.cos(y))) < 1e-12
+
+
+def test_compiled_magic_formula_matches_numpy_over_the_prior_box():
+    rng = np.random.default_rng(0)
+    n = 200_000
+    B, C, D, E = (rng.uniform(*PRIOR_BOX[k], n) for k in ("B", "C", "D", "E"))
+    kappa = np.concatenate([rng.uniform(-1.0, 1.0, n // 2), rng.uniform(-50.0, 50.0, n // 2)])
+    m, s = np.empty(n), np.empty(n)
+    _mf_many(kappa, B, C, D, E, m, s)
+    m_ref, s_ref = mu_and_slope(kappa, B, C, D, E)
+    assert np.max(np.abs(m - m_ref)) < 1e-9
+    assert np.max(np.abs(s - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
+    np.testing.assert_allclose(mu_particles(kappa, B, C, D, E), m_ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(mu_particles(0.08, B, C, D, E), mu(0.08, B, C, D, E), atol=1e-9)
+
+
+def test_kernels_are_deterministic():
+    rng = np.random.default_rng(1)
+    args = [rng.uniform(*PRIOR_BOX[k], 1000) for k in ("B", "C", "D", "E")]
+    kappa = rng.uniform(-0.5, 0.5, 1000)
+    first = mu_particles(kappa, *args)
+    assert mu_particles(kappa, *args).tobytes() == first.tobytes()
+
+
+_PREDICT_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    import numpy as np
+    from tval_ecu.core.estimator.model import LongitudinalModel
+    from tval_ecu.vehicle import load_vehicle
+    model = LongitudinalModel(load_vehicle())
+    rng = np.random.default_rng(5)
+    x = np.empty((7, 1001))
+    x[0] = rng.uniform(0.0, 40.0, 1001)
+    x[1] = x[0] / model.radius_m * rng.uniform(0.8, 1.3, 1001)
+    x[2] = x[0] / model.radius_m * rng.uniform(0.8, 1.3, 1001)
+    for row, (lo, hi) in zip(range(3, 7), [(4, 21), (1.3, 1.7), (0.2, 1.6), (-12, 2)]):
+        x[row] = rng.uniform(lo, hi, 1001)
+    out = model.predict(x, 120.0, rng.uniform(-900, 900, 1001), 4100.0, 3900.0, 0.01)
+    sys.stdout.write(np.concatenate([x.ravel(), out.mu_front, out.accel_m_s2]).tobytes().hex())
+    """
+)
+
+
+@pytest.mark.slow
+def test_model_step_is_identical_with_256_and_512_bit_vectors(tmp_path):
+    """The kernels hold no reduction and no reassociation, so the vector width (which
+    numba picks from the CPU) does not change a bit of the result."""
+    results = []
+    for bits in ("256", "512"):
+        env = {
+            **os.environ,
+            "TVAL_JIT_VECTOR_BITS": bits,
+            "NUMBA_CACHE_DIR": str(tmp_path / bits),
+        }
+        env.pop("NUMBA_CPU_NAME", None)
+        env.pop("NUMBA_CPU_FEATURES", None)
+        done = subprocess.run(
+            [sys.executable, "-c", _PREDICT_SCRIPT],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        )
+        results.append(done.stdout)
+    assert len(results[0]) > 1000
+    assert results[0] == results[1]
