@@ -65,8 +65,9 @@ def uniform(key: np.uint64, counter: np.uint64) -> float:
 
 @jit.inline
 def log_positive(x: float) -> float:
-    r"""Natural logarithm of a positive, normal float64 (error below 1.2e-14, relative
-    where |ln x| > 1).
+    r"""Natural logarithm of a positive, normal float64.
+
+    The error is below 1.2e-14 (relative where :math:`|\ln x| > 1`):
 
     .. math::
 
