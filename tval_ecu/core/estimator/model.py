@@ -125,8 +125,7 @@ class LongitudinalModel:
             rear = torque_rear_nm.astype(particles.dtype, copy=False)
         else:
             rear = np.full(n, torque_rear_nm, dtype=particles.dtype)
-        kernel = _predict_f64 if c is jit.F64 else _predict_f32
-        kernel(
+        _predict_kernel(
             particles,
             real(torque_front_nm),
             rear,
@@ -143,6 +142,7 @@ class LongitudinalModel:
             out.accel_m_s2,
             real(SLIP_SPEED_FLOOR_M_S),
             real(_SMALL_SLIP),
+            c,
         )
         return out
 
@@ -208,89 +208,7 @@ def _solve(
 
 
 @jit.kernel
-def _predict_f64(
-    x: FloatArray,
-    torque_front_nm: float,
-    torque_rear_nm: FloatArray,
-    fz_f: float,
-    fz_r: float,
-    h: float,
-    R: float,
-    m: float,
-    iw: float,
-    drag_k: float,
-    rolling: float,
-    mu_f_out: FloatArray,
-    mu_r_out: FloatArray,
-    accel_out: FloatArray,
-    floor: float,
-    small_slip: float,
-) -> None:
-    """:func:`_predict_loop` in float64, its constants folded into the code."""
-    _predict_loop(
-        x,
-        torque_front_nm,
-        torque_rear_nm,
-        fz_f,
-        fz_r,
-        h,
-        R,
-        m,
-        iw,
-        drag_k,
-        rolling,
-        mu_f_out,
-        mu_r_out,
-        accel_out,
-        floor,
-        small_slip,
-        jit.F64,
-    )
-
-
-@jit.kernel
-def _predict_f32(
-    x: FloatArray,
-    torque_front_nm: float,
-    torque_rear_nm: FloatArray,
-    fz_f: float,
-    fz_r: float,
-    h: float,
-    R: float,
-    m: float,
-    iw: float,
-    drag_k: float,
-    rolling: float,
-    mu_f_out: FloatArray,
-    mu_r_out: FloatArray,
-    accel_out: FloatArray,
-    floor: float,
-    small_slip: float,
-) -> None:
-    """:func:`_predict_loop` in float32, its constants folded into the code."""
-    _predict_loop(
-        x,
-        torque_front_nm,
-        torque_rear_nm,
-        fz_f,
-        fz_r,
-        h,
-        R,
-        m,
-        iw,
-        drag_k,
-        rolling,
-        mu_f_out,
-        mu_r_out,
-        accel_out,
-        floor,
-        small_slip,
-        jit.F32,
-    )
-
-
-@jit.inline
-def _predict_loop(
+def _predict_kernel(
     x: FloatArray,
     torque_front_nm: float,
     torque_rear_nm: FloatArray,
