@@ -310,11 +310,11 @@ def test_holding_the_rear_wheel_at_its_peak_identifies_d_within_5_percent_in_hal
     curves with a higher peak elsewhere still pass through that point. On dry the data
     also leave the curve's shape open: some seeds settle on a curve with the right peak
     but the wrong shape (C at the box edge, 1.7), whose friction at the held slip reads
-    0.75-0.92 of the truth, and once in a while on a lower peak. Measured over seeds
+    0.75-0.89 of the truth, and once in a while on a lower peak. Measured over seeds
     1..16 with the compiled filter (``tval_ecu.core.noise``'s normals): D inside the 5 %
     band within 0.5 s and within 6 % at the end for 15 of 16 dry seeds (seed 2 settles
     at -10.2 %), 16 of 16 wet and snow; final error dry -4.5..+2.6 %, wet +0.9..+3.4 %,
-    snow +1.1..+3.8 %; the friction at the held slip within 5 % on 10 of 16 dry seeds
+    snow +1.0..+3.8 %; the friction at the held slip within 5 % on 10 of 16 dry seeds
     and all wet and snow ones. (With numpy's normals: dry 16 of 16 within 5 %, at -4.4 %
     for seed 2; friction 11 of 16.) So on seeds 1..4 both are checked on three seeds in
     four per surface, and the belief's contraction on all.
