@@ -18,8 +18,8 @@ calls no library function and has no division check, so every kernel is compiled
 
 The compiled code is cached on disk (numba's ``cache=True``, in ``__pycache__`` next
 to the source or under ``NUMBA_CACHE_DIR``), so only the first process after an
-install pays the compilation (about 5 s); :func:`warm_up` runs every kernel once so
-that no ECU cycle does.
+install pays the compilation (about 6 s); :func:`tval_ecu.core.step.warm_up_kernels`
+runs every kernel once so that no ECU cycle does.
 
 Polynomial accuracy (measured against numpy on 200,001 points, float64): arctangent
 7.3e-11 absolute on the whole real line; sine 2.7e-13 and cosine 8.0e-13 absolute on
