@@ -34,6 +34,8 @@ def test_defaults_and_a_full_file(tmp_path):
     assert config.step.tuning.k_s2 == 2.5 and config.step.policy is TvalPolicy.PASSIVE
     assert config.period_ns == 20_000_000
     assert config.step.estimator.n_particles == 500 and config.step.estimator_seed == 3
+    assert base.spin_ns == 500_000 and config.spin_ns == 500_000
+    assert load_config(write(tmp_path, "[cycle]\nspin_us = 0\n")).spin_ns == 0
 
 
 @pytest.mark.parametrize(
@@ -45,6 +47,8 @@ def test_defaults_and_a_full_file(tmp_path):
         ("[cycle]\nperiod_ms = 0\n", r"\[cycle\].period_ms = 0 must be >= 1"),
         ("[estimator]\nparticles = 5\n", "n_particles = 5 must be >= 10"),
         ("extra = 1\n", "unknown entry 'extra'"),
+        ("[cycle]\nspin_us = 10000\n", r"\[cycle\].spin_us = 10000 must be below the period"),
+        ("[cycle]\nspin_us = -1\n", r"\[cycle\].spin_us = -1 must be >= 0"),
     ],
 )
 def test_bad_values_name_their_key(tmp_path, text, message):
@@ -61,7 +65,7 @@ def test_a_bad_tuning_value_names_the_tuning_key(tmp_path):
 def test_side_file_record_round_trips_tuning_and_policy():
     config = with_policy(default_config(), TvalPolicy.ALWAYS_ON)
     back = config_from_dict(config_to_dict(config), "record")
-    assert back.step == config.step
+    assert back.step == config.step and back.spin_ns == config.spin_ns
     record = config_to_dict(config)
     del record["tuning"]
     with pytest.raises(EcuConfigError, match="not an ECU configuration record"):

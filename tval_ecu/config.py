@@ -13,6 +13,7 @@ Tables and keys (defaults in brackets)::
     period_ms = 10                      # base period; every DBC cycle time is a multiple
     max_rx_frames = 64                  # frames taken per cycle, the rest wait
     gc_slack_ms = 2                     # slack needed for a GC run after a cycle
+    spin_us = 500                       # real time: busy-wait the last us before a cycle
     overrun_degrade_cycles = 3          # overruns in a row that degrade TVAL to the driver
     overrun_recover_cycles = 100        # clean cycles in a row that end the degraded mode
 
@@ -72,6 +73,7 @@ class EcuConfig:
     dbc_path: Path | None = None
     max_rx_frames: int = 64
     gc_slack_ns: int = 2_000_000
+    spin_ns: int = 500_000
     source: str = "defaults"
 
     @property
@@ -95,6 +97,7 @@ _KEYS: dict[str, tuple[str, ...]] = {
         "period_ms",
         "max_rx_frames",
         "gc_slack_ms",
+        "spin_us",
         "overrun_degrade_cycles",
         "overrun_recover_cycles",
     ),
@@ -208,12 +211,19 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
         )
     except ValueError as exc:
         raise EcuConfigError(f"{where}: {exc}") from exc
+    spin_ns = _int(cyc.get("spin_us", 500), f"{where}: [cycle].spin_us", 0) * 1000
+    if spin_ns >= step.period_ns:
+        raise EcuConfigError(
+            f"{where}: [cycle].spin_us = {spin_ns // 1000} must be below the period "
+            f"({step.period_ns // 1000} us)"
+        )
     return EcuConfig(
         step=step,
         monitor=monitor,
         dbc_path=paths["dbc"],
         max_rx_frames=_int(cyc.get("max_rx_frames", 64), f"{where}: [cycle].max_rx_frames", 1),
         gc_slack_ns=_int(cyc.get("gc_slack_ms", 2), f"{where}: [cycle].gc_slack_ms", 0) * NS_PER_MS,
+        spin_ns=spin_ns,
         source=where,
     )
 
@@ -294,6 +304,7 @@ def config_to_dict(config: EcuConfig) -> dict[str, Any]:
         "monitor": dataclasses.asdict(config.monitor),
         "max_rx_frames": config.max_rx_frames,
         "gc_slack_ns": config.gc_slack_ns,
+        "spin_ns": config.spin_ns,
     }
 
 
@@ -318,6 +329,7 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
             monitor=MonitorParams(**data["monitor"]),
             max_rx_frames=int(data["max_rx_frames"]),
             gc_slack_ns=int(data["gc_slack_ns"]),
+            spin_ns=int(data.get("spin_ns", 0)),
             source=where,
         )
     except (KeyError, TypeError, ValueError) as exc:

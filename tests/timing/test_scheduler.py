@@ -70,6 +70,18 @@ def test_simulated_clock_refuses_to_go_back():
         clock.set_ns(9)
 
 
+@pytest.mark.parametrize("spin_ns", [0, 300_000, 3_000_000])
+def test_monotonic_sleep_never_wakes_early_with_or_without_the_final_spin(spin_ns):
+    clock = MonotonicClock(spin_ns)
+    for _ in range(20):
+        deadline = clock.now_ns() + 1_000_000
+        clock.sleep_until_ns(deadline)
+        assert clock.now_ns() >= deadline
+    clock.sleep_until_ns(clock.now_ns() - 5)  # in the past: returns at once
+    with pytest.raises(ValueError, match="spin_ns = -1 must be >= 0"):
+        MonotonicClock(-1)
+
+
 def test_monotonic_loop_keeps_its_rate():
     clock = MonotonicClock()
     starts: list[int] = []

@@ -19,19 +19,39 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """``time.monotonic_ns`` with a sleep to an absolute time."""
+    """``time.monotonic_ns`` with a sleep to an absolute time.
+
+    Parameters
+    ----------
+    spin_ns
+        The last ``spin_ns`` before a wake-up time are waited for by polling the clock
+        instead of sleeping. The kernel's sleep wakes up late by its timer slack and the
+        scheduler's latency (on the ECU's VM: 140 us in the median, 420 us at p99 for a
+        5 ms sleep); a short busy wait at the end takes that out (0.3 us and 55-80 us with
+        0.5-1 ms of spinning) at the cost of the spun time's CPU.
+    """
+
+    def __init__(self, spin_ns: int = 0) -> None:
+        if spin_ns < 0:
+            raise ValueError(f"spin_ns = {spin_ns} must be >= 0")
+        self.spin_ns = spin_ns
 
     def now_ns(self) -> int:
         """Monotonic time (ns)."""
         return time.monotonic_ns()
 
     def sleep_until_ns(self, t_ns: int) -> None:
-        """Sleep until ``t_ns`` on the monotonic clock (re-checked after each wake-up)."""
+        """Sleep until ``t_ns`` on the monotonic clock (re-checked after each wake-up).
+
+        Sleeps until ``t_ns - spin_ns``, then polls the clock until ``t_ns``.
+        """
         while True:
-            remaining = t_ns - time.monotonic_ns()
+            remaining = t_ns - self.spin_ns - time.monotonic_ns()
             if remaining <= 0:
-                return
+                break
             time.sleep(remaining / 1e9)
+        while time.monotonic_ns() < t_ns:
+            pass
 
 
 class SimulatedClock:

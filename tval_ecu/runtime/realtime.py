@@ -45,7 +45,7 @@ def run_ecu_realtime(
     tval_ecu.can.bus.BusOpenError
         The bus cannot be opened.
     """
-    clock = MonotonicClock()
+    clock = MonotonicClock(config.spin_ns)
     bus = open_bus(interface, channel)
     try:
         app = EcuApp(db, config, bus, clock)

@@ -142,7 +142,7 @@ def run_timing(
     feeder = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
     ecu_bus = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
     sim_clock = SimulatedClock(start_ns)
-    wall = MonotonicClock()
+    wall = MonotonicClock(config.spin_ns)
     try:
         app = EcuApp(db, config, ecu_bus, sim_clock)
     except Exception:
@@ -157,12 +157,12 @@ def run_timing(
 
     def one_cycle(deadline_ns: int) -> None:
         nonlocal k, n, active
+        if realtime:  # the start, before the harness feeds this cycle's input frames
+            lateness[n] = wall.now_ns() - deadline_ns
         t = start_ns + n * period
         while k < len(frames) and frame_ns[k] <= t:
             feeder.send(frames[k])
             k += 1
-        if realtime:
-            lateness[n] = wall.now_ns() - deadline_ns
         if n == warmup:
             app.stage_stamps = stamps
         sim_clock.set_ns(t)
