@@ -10,6 +10,7 @@ from tval_ecu.can import frames
 from tval_ecu.can.dbc import SignalValue, load_database
 from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.tyre import MagicFormula
+from tval_ecu.runtime.app import EcuApp
 
 DB = load_database()
 #: The ECU's base period (ns).
@@ -36,6 +37,16 @@ def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
     if k % 10 == 0:
         tx("GNSS_SPEED", frames.gnss_signals(GnssSpeed(6.6, True)))
         tx("RAIN_LIGHT", frames.rain_light_signals(RainLight("rain", 60.0)))
+
+
+def run_cycles(
+    app: EcuApp, bench: can.BusABC, counters: dict[str, int], cycles: range
+) -> list[can.Message]:
+    """Feed and run ``app``'s cycles ``cycles`` (:func:`send_inputs`); what it sent."""
+    for k in cycles:
+        send_inputs(bench, k, counters)
+        app.cycle(k * P)
+    return received(bench)
 
 
 def received(bus: can.BusABC) -> list[can.Message]:

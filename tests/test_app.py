@@ -2,7 +2,7 @@
 
 import can
 
-from tests.helpers import DB, P, received, send_inputs
+from tests.helpers import DB, P, received, run_cycles, send_inputs
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.runtime import app as app_module
@@ -34,10 +34,7 @@ def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, mon
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
     counters: dict[str, int] = {}
-    for k in range(3):
-        send_inputs(bench, k, counters)
-        app.cycle(k * P)
-    received(bench)
+    run_cycles(app, bench, counters, range(3))
 
     def broken(*args):
         raise ZeroDivisionError("injected")

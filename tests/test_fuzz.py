@@ -16,7 +16,7 @@ import can
 import hypothesis.strategies as st
 from hypothesis import HealthCheck, given, seed, settings
 
-from tests.helpers import DB, P, received, send_inputs
+from tests.helpers import DB, P, received, run_cycles, send_inputs
 from tval_ecu.can.e2e import apply_e2e
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime.app import EcuApp
@@ -102,10 +102,9 @@ def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, k
     try:
         app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
         counters: dict[str, int] = {}
-        for k in range(WARM_CYCLES):  # a running ECU: estimator initialised, TVAL may act
-            send_inputs(bench, k, counters)
-            app.cycle(k * P)
-        out = [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
+        # A running ECU: estimator initialised, TVAL may act.
+        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
+        out = [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
         for j, batch in enumerate(batches):
             k = WARM_CYCLES + j
             if keep_inputs:  # the real inputs go on among the garbage

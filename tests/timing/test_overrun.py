@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tests.helpers import DB, P, received, send_inputs
+from tests.helpers import DB, P, received, run_cycles, send_inputs
 from tests.test_step import PARAMS, inputs
 from tval_ecu.can import frames
 from tval_ecu.config import default_config
@@ -32,10 +32,7 @@ def test_overruns_and_step_time_reach_status_and_diag(buses):
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
     counters: dict[str, int] = {}
-    for k in range(10):
-        send_inputs(bench, k, counters)
-        app.cycle(k * P)
-    received(bench)
+    run_cycles(app, bench, counters, range(10))
     app.note_overrun(3)
     send_inputs(bench, 10, counters)
     app.cycle(10 * P)

@@ -177,6 +177,20 @@ def real_of(dtype: np.dtype[Any]) -> Real:
 
 
 @inline
+def horner(coefficients: tuple[float, ...], s: float) -> float:
+    r""":math:`\sum_k a_k s^k` by Horner's rule, from the highest coefficient down.
+
+    The loop runs over a tuple whose length numba knows, so it is unrolled: the same
+    multiply-adds, in the same order, as the chain written out.
+    """
+    n = len(coefficients)
+    p = coefficients[n - 1]
+    for k in range(n - 2, -1, -1):
+        p = p * s + coefficients[k]
+    return p
+
+
+@inline
 def atan_and_slope(x: float, c: Real) -> tuple[float, float]:
     r"""Arctangent of any real x (to 7.3e-11 in float64) and its derivative :math:`1/(1+x^2)`.
 
@@ -196,18 +210,7 @@ def atan_and_slope(x: float, c: Real) -> tuple[float, float]:
     q = c.one / (a * d if big else d)
     t = q * d if big else a
     s = t * t
-    p = c.atan[11]
-    p = p * s + c.atan[10]
-    p = p * s + c.atan[9]
-    p = p * s + c.atan[8]
-    p = p * s + c.atan[7]
-    p = p * s + c.atan[6]
-    p = p * s + c.atan[5]
-    p = p * s + c.atan[4]
-    p = p * s + c.atan[3]
-    p = p * s + c.atan[2]
-    p = p * s + c.atan[1]
-    p = p * s + c.atan[0]
+    p = horner(c.atan, s)
     r = t * p
     r = c.half_pi - r if big else r
     return (-r if x < c.zero else r), (q * a if big else q)
@@ -225,18 +228,6 @@ def sin_cos(y: float, c: Real) -> tuple[float, float]:
     far = abs(y) > c.half_pi
     r = (c.pi - y if y > c.zero else -c.pi - y) if far else y
     s = r * r
-    sp = c.sin[6]
-    sp = sp * s + c.sin[5]
-    sp = sp * s + c.sin[4]
-    sp = sp * s + c.sin[3]
-    sp = sp * s + c.sin[2]
-    sp = sp * s + c.sin[1]
-    sp = sp * s + c.sin[0]
-    cp = c.cos[6]
-    cp = cp * s + c.cos[5]
-    cp = cp * s + c.cos[4]
-    cp = cp * s + c.cos[3]
-    cp = cp * s + c.cos[2]
-    cp = cp * s + c.cos[1]
-    cp = cp * s + c.cos[0]
+    sp = horner(c.sin, s)
+    cp = horner(c.cos, s)
     return r * sp, -cp if far else cp

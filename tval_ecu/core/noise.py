@@ -40,6 +40,8 @@ _MANTISSA = np.uint64((1 << 52) - 1)
 _ONE_BITS = np.uint64(1023 << 52)
 _LN2 = math.log(2.0)
 _SQRT2 = math.sqrt(2.0)
+#: artanh(s) / s = sum of s^(2k) / (2k + 1), k = 0..7.
+_ARTANH = tuple(1.0 / (2 * k + 1) for k in range(8))
 
 
 def draw_key(rng: np.random.Generator) -> np.uint64:
@@ -83,16 +85,7 @@ def log_positive(x: float) -> float:
         m = 0.5 * m
         e += 1.0
     s = (m - 1.0) / (m + 1.0)
-    s2 = s * s
-    p = 1.0 / 15.0
-    p = p * s2 + 1.0 / 13.0
-    p = p * s2 + 1.0 / 11.0
-    p = p * s2 + 1.0 / 9.0
-    p = p * s2 + 1.0 / 7.0
-    p = p * s2 + 1.0 / 5.0
-    p = p * s2 + 1.0 / 3.0
-    p = p * s2 + 1.0
-    return e * _LN2 + 2.0 * s * p
+    return e * _LN2 + 2.0 * s * jit.horner(_ARTANH, s * s)
 
 
 @jit.inline
@@ -123,20 +116,22 @@ def _fill_uniform(key: np.uint64, out: FloatArray) -> None:
         out[i] = uniform(key, np.uint64(i))
 
 
+def _flat(out: FloatArray) -> FloatArray:
+    if out.dtype != np.float64 or not out.flags.c_contiguous:
+        raise ValueError("out must be a C-contiguous float64 array")
+    return out.reshape(-1)
+
+
 def standard_normal(rng: np.random.Generator, out: FloatArray) -> FloatArray:
     """Fill ``out`` (a C-contiguous float64 array, any shape) with standard normals.
 
     One key is taken from ``rng``; returns ``out``.
     """
-    if out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise ValueError("out must be a C-contiguous float64 array")
-    _fill_normal(draw_key(rng), out.reshape(-1))
+    _fill_normal(draw_key(rng), _flat(out))
     return out
 
 
 def uniform_01(rng: np.random.Generator, out: FloatArray) -> FloatArray:
     """Fill ``out`` (C-contiguous float64) with uniforms on (0, 1]; one key from ``rng``."""
-    if out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise ValueError("out must be a C-contiguous float64 array")
-    _fill_uniform(draw_key(rng), out.reshape(-1))
+    _fill_uniform(draw_key(rng), _flat(out))
     return out

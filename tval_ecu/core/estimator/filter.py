@@ -74,11 +74,12 @@ PARAM_ROWS = slice(3, 7)
 #: Row of D in the particle array.
 D_ROW = 5
 _BOX = np.array(list(PRIOR_BOX.values()))  # (7, 2): low, high per dimension
-#: Bounds of the likelihood's finiteness check (every row finite) and of the
-#: Metropolis-Hastings target (the states finite, the parameters inside the prior box).
-_ANY_LOW, _ANY_HIGH = np.full(N_DIMS, -np.inf), np.full(N_DIMS, np.inf)
-_MOVE_LOW = np.concatenate([_ANY_LOW[STATE_ROWS], _BOX[PARAM_ROWS, 0]])
-_MOVE_HIGH = np.concatenate([_ANY_HIGH[STATE_ROWS], _BOX[PARAM_ROWS, 1]])
+#: Bounds of the likelihood's check, per row from the first: for the update the states
+#: finite (the parameters cannot leave the box), for the Metropolis-Hastings target the
+#: states finite and the parameters inside the prior box.
+_FINITE_LOW, _FINITE_HIGH = np.full(N_STATES, -np.inf), np.full(N_STATES, np.inf)
+_MOVE_LOW = np.concatenate([_FINITE_LOW, _BOX[PARAM_ROWS, 0]])
+_MOVE_HIGH = np.concatenate([_FINITE_HIGH, _BOX[PARAM_ROWS, 1]])
 
 
 @dataclass(frozen=True, slots=True)
@@ -326,7 +327,7 @@ class ParticleFilter:
 
         items, rejected = self._gate(meas, weights)
         used = len(items)
-        ll = log_likelihood(x, items, _ANY_LOW, _ANY_HIGH)  # -inf where not finite
+        ll = log_likelihood(x, items, _FINITE_LOW, _FINITE_HIGH)  # -inf where not finite
         c.rejected_measurements += rejected
         reinit = False
         if rejected and not used:
@@ -421,8 +422,9 @@ def log_likelihood(
 
     .. math:: \log p(y \mid x^i) = -\sum_j \frac{(y_j - x^i_{r(j)})^2}{2 r_j}
 
-    A particle with any row outside the open interval (``low``, ``high``) of that row
-    (one bound per row; with infinite bounds: any non-finite value) gets :math:`-\infty`.
+    A particle with any of the first ``len(low)`` rows outside the open interval
+    (``low``, ``high``) of that row (with infinite bounds: not finite) gets
+    :math:`-\infty`.
     """
     rows = np.array([row for row, _, _ in items], dtype=np.intp)
     values = np.array([y for _, y, _ in items], dtype=np.float64)
@@ -451,7 +453,7 @@ def _log_likelihood_kernel(
         for i in range(n):
             d = x[row, i] - y
             out[i] -= c * d * d
-    for row in range(x.shape[0]):
+    for row in range(low.shape[0]):
         lo, hi = low[row], high[row]
         for i in range(n):
             if not (lo < x[row, i] < hi):

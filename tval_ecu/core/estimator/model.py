@@ -54,6 +54,9 @@ from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 
+#: Slip below which the chord mu / kappa is taken as its limit B C D.
+_SMALL_SLIP = 1e-9
+
 
 @dataclass(frozen=True, slots=True)
 class PredictOutput:
@@ -145,10 +148,6 @@ class LongitudinalModel:
             c,
         )
         return out
-
-
-#: Slip below which the chord mu / kappa is taken as its limit B C D.
-_SMALL_SLIP = 1e-9
 
 
 @jit.inline
