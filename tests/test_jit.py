@@ -79,6 +79,7 @@ _PREDICT_SCRIPT = textwrap.dedent(
     """
     import sys
     import numpy as np
+    from tval_ecu.core.controller.dcee import dcee_action
     from tval_ecu.core.estimator.model import LongitudinalModel
     from tval_ecu.vehicle import load_vehicle
     model = LongitudinalModel(load_vehicle())
@@ -89,8 +90,16 @@ _PREDICT_SCRIPT = textwrap.dedent(
     x[2] = x[0] / model.radius_m * rng.uniform(0.8, 1.3, 1001)
     for row, (lo, hi) in zip(range(3, 7), [(4, 21), (1.3, 1.7), (0.2, 1.6), (-12, 2)]):
         x[row] = rng.uniform(lo, hi, 1001)
-    out = model.predict(x, 120.0, rng.uniform(-900, 900, 1001), 4100.0, 3900.0, 0.01)
-    sys.stdout.write(np.concatenate([x.ravel(), out.mu_front, out.accel_m_s2]).tobytes().hex())
+    out = model.predict(x, 120.0, -350.0, 4100.0, 3900.0, 0.01)
+    w = np.full(1001, 1.0 / 1001)
+    increments = (0.0, 1.0, -1.0, 10.0, -10.0, 100.0, -100.0)
+    dcee = dcee_action(
+        x, w, model, 400.0, 120.0, 4100.0, 3900.0, 0.05, 0.01, increments, (-2000.0, 2000.0),
+        200.0, 0.5, 1001, 4, 3,
+    )
+    sys.stdout.write(
+        np.concatenate([x.ravel(), out.mu_front, out.accel_m_s2, dcee.costs_n]).tobytes().hex()
+    )
     """
 )
 
@@ -98,7 +107,8 @@ _PREDICT_SCRIPT = textwrap.dedent(
 @pytest.mark.slow
 def test_model_step_is_identical_with_256_and_512_bit_vectors(tmp_path):
     """The kernels hold no reduction and no reassociation, so the vector width (which
-    numba picks from the CPU) does not change a bit of the result."""
+    numba picks from the CPU) does not change a bit of the result: the filter's model
+    step (float64) and the DCEE's rollouts (float32)."""
     results = []
     for bits in ("256", "512"):
         env = {
@@ -119,3 +129,49 @@ def test_model_step_is_identical_with_256_and_512_bit_vectors(tmp_path):
         results.append(done.stdout)
     assert len(results[0]) > 1000
     assert results[0] == results[1]
+
+
+def test_float32_polynomials_reach_float32_rounding():
+    """The shorter float32 fits (jit.F32) are accurate to about float32's own rounding."""
+    x = np.concatenate([np.linspace(-3.0, 3.0, 60_001), np.geomspace(1e-6, 1e6, 5_001)])
+    x = np.concatenate([x, -x]).astype(np.float32)
+    a, s = np.empty_like(x), np.empty_like(x)
+    _atan_many_32(x, a, s)
+    assert np.max(np.abs(a - np.arctan(x.astype(np.float64)))) < 3e-7
+    y = np.linspace(-np.pi, np.pi, 200_001).astype(np.float32)
+    sn, cs = np.empty_like(y), np.empty_like(y)
+    _sin_cos_many_32(y, sn, cs)
+    assert np.max(np.abs(sn - np.sin(y.astype(np.float64)))) < 5e-7
+    assert np.max(np.abs(cs - np.cos(y.astype(np.float64)))) < 5e-7
+
+
+@jit.kernel
+def _atan_many_32(x, out_a, out_s):
+    for i in range(x.shape[0]):
+        out_a[i], out_s[i] = jit.atan_and_slope(x[i], jit.F32)
+
+
+@jit.kernel
+def _sin_cos_many_32(y, out_s, out_c):
+    for i in range(y.shape[0]):
+        out_s[i], out_c[i] = jit.sin_cos(y[i], jit.F32)
+
+
+@jit.kernel
+def _exp_many(x, out):
+    for i in range(x.shape[0]):
+        out[i] = jit.exp_normal(x[i])
+
+
+def test_exponential_over_the_normal_range():
+    x = np.concatenate([np.linspace(-708.0, 709.0, 400_001), np.linspace(-1.0, 1.0, 20_001)])
+    out = np.empty_like(x)
+    _exp_many(x, out)
+    ref = np.exp(x)
+    assert np.max(np.abs(out - ref) / ref) < 8e-16  # about 3 ulp
+    assert _exp_one(0.0) == 1.0
+
+
+@jit.kernel
+def _exp_one(x):
+    return jit.exp_normal(x)

@@ -24,7 +24,9 @@ runs every kernel once so that no ECU cycle does.
 Polynomial accuracy (measured against numpy on 200,001 points, float64): arctangent
 7.3e-11 absolute on the whole real line; sine 2.7e-13 and cosine 8.0e-13 absolute on
 :math:`[-\pi, \pi]`. The coefficients are least-squares fits on 4,000 Chebyshev nodes,
-refined by 30 Lawson reweightings towards the minimax fit.
+refined by 30 Lawson reweightings towards the minimax fit. The float32 constants
+(:data:`F32`) are shorter fits of the same kind, accurate to float32's rounding
+(1.2e-7 for the arctangent, 1.5e-7 for sine and cosine, in float32 arithmetic).
 """
 
 from __future__ import annotations
@@ -130,6 +132,34 @@ _COS = (
 )
 
 
+# The same on float32's scale (errors 1.2e-7, 1.5e-7 and 1.5e-7 in float32 arithmetic,
+# at float32's own rounding; fitted as above, with 8, 5 and 5 terms instead of 12, 7, 7).
+_ATAN_32 = (
+    0.9999993443489075,
+    -0.33329862356185913,
+    0.19946567714214325,
+    -0.13908633589744568,
+    0.09642203897237778,
+    -0.055912356823682785,
+    0.021862952038645744,
+    -0.004054560326039791,
+)
+_SIN_32 = (
+    1.0,
+    -0.16666647791862488,
+    0.008332899771630764,
+    -0.00019800897280219942,
+    2.590488293208182e-06,
+)
+_COS_32 = (
+    0.9999999403953552,
+    -0.4999990463256836,
+    0.04166358336806297,
+    -0.0013853703858330846,
+    2.3153930669650435e-05,
+)
+
+
 class Real(NamedTuple):
     """The constants of the kernels in one floating-point type (float64 or float32).
 
@@ -143,28 +173,23 @@ class Real(NamedTuple):
     two: float
     half_pi: float
     pi: float
+    atan_cap: float
     atan: tuple[float, ...]
     sin: tuple[float, ...]
     cos: tuple[float, ...]
 
 
-def _real(kind: type[np.floating[Any]]) -> Real:
+def _real(
+    kind: type[np.floating[Any]], atan_cap: float, polynomials: tuple[tuple[float, ...], ...]
+) -> Real:
     # Typed as float for the kernels' annotations; the values are numpy scalars of `kind`.
     f = cast(Callable[[float], float], kind)
-    return Real(
-        f(0.0),
-        f(1.0),
-        f(2.0),
-        f(HALF_PI),
-        f(math.pi),
-        tuple(f(a) for a in _ATAN),
-        tuple(f(a) for a in _SIN),
-        tuple(f(a) for a in _COS),
-    )
+    atan, sin, cos = (tuple(f(a) for a in p) for p in polynomials)
+    return Real(f(0.0), f(1.0), f(2.0), f(HALF_PI), f(math.pi), f(atan_cap), atan, sin, cos)
 
 
-F64 = _real(np.float64)
-F32 = _real(np.float32)
+F64 = _real(np.float64, 1e50, (_ATAN, _SIN, _COS))
+F32 = _real(np.float32, 1e6, (_ATAN_32, _SIN_32, _COS_32))
 
 
 def real_of(dtype: np.dtype[Any]) -> Real:
@@ -178,16 +203,27 @@ def real_of(dtype: np.dtype[Any]) -> Real:
 
 @inline
 def horner(coefficients: tuple[float, ...], s: float) -> float:
-    r""":math:`\sum_k a_k s^k` by Horner's rule, from the highest coefficient down.
+    r""":math:`\sum_k a_k s^k` by second-order Horner: the even and the odd terms apart.
 
-    The loop runs over a tuple whose length numba knows, so it is unrolled: the same
-    multiply-adds, in the same order, as the chain written out.
+    .. math:: \sum_k a_k s^k = \sum_j a_{2j} (s^2)^j + s \sum_j a_{2j+1} (s^2)^j
+
+    Each sum by Horner's rule in :math:`s^2`, from the highest coefficient down. The two
+    chains are independent, so the polynomial's latency is about half of plain Horner's
+    (the kernels' loops are long dependency chains: the latency, not the number of
+    operations, bounds them). The loops run over a tuple whose length numba knows, so
+    they are unrolled.
     """
     n = len(coefficients)
-    p = coefficients[n - 1]
-    for k in range(n - 2, -1, -1):
-        p = p * s + coefficients[k]
-    return p
+    s2 = s * s
+    top_even = (n - 1) - (n - 1) % 2
+    top_odd = (n - 1) - n % 2
+    even = coefficients[top_even]
+    for k in range(top_even - 2, -1, -2):
+        even = even * s2 + coefficients[k]
+    odd = coefficients[top_odd]
+    for k in range(top_odd - 2, 0, -2):
+        odd = odd * s2 + coefficients[k]
+    return even + s * odd
 
 
 @inline
@@ -208,12 +244,66 @@ def atan_and_slope(x: float, c: Real) -> tuple[float, float]:
     d = c.one + x * x
     big = a > c.one
     q = c.one / (a * d if big else d)
+    return _atan_finish(x, a, d, big, q, c)
+
+
+@inline
+def atan_and_slope_2(x: float, y: float, c: Real) -> tuple[float, float, float, float]:
+    r""":func:`atan_and_slope` of two arguments with one division.
+
+    With :math:`X, Y` the two denominators of :func:`atan_and_slope`,
+    :math:`q = 1/(XY)` gives :math:`1/X = qY` and :math:`1/Y = qX`. So that the product
+    cannot overflow, :math:`|x|` and :math:`|y|` are first capped at ``c.atan_cap``
+    (1e50 in float64, 1e6 in float32; the arctangent there is within
+    :math:`1/\text{cap}` of :math:`\pm\pi/2`, 8 float32 ulps at most, and only for
+    slips no tyre reaches). Returns (atan x, its slope, atan y, its slope).
+    """
+    ax, ay = min(abs(x), c.atan_cap), min(abs(y), c.atan_cap)
+    dx, dy = c.one + ax * ax, c.one + ay * ay
+    big_x, big_y = ax > c.one, ay > c.one
+    den_x = ax * dx if big_x else dx
+    den_y = ay * dy if big_y else dy
+    q = c.one / (den_x * den_y)
+    atan_x, slope_x = _atan_finish(x, ax, dx, big_x, q * den_y, c)
+    atan_y, slope_y = _atan_finish(y, ay, dy, big_y, q * den_x, c)
+    return atan_x, slope_x, atan_y, slope_y
+
+
+@inline
+def _atan_finish(x: float, a: float, d: float, big: bool, q: float, c: Real) -> tuple[float, float]:
+    # q = 1 / (a d) where big, else 1 / d (atan_and_slope).
     t = q * d if big else a
     s = t * t
-    p = horner(c.atan, s)
-    r = t * p
+    r = t * horner(c.atan, s)
     r = c.half_pi - r if big else r
     return (-r if x < c.zero else r), (q * a if big else q)
+
+
+_LOG2_E = 1.0 / math.log(2.0)
+# ln 2 in two parts (Cody and Waite): the high part has 32 significant bits, so k times
+# it is exact for the |k| <= 1100 of float64's range; the low part is the rest of ln 2
+# rounded to float64 (fdlibm's constants).
+_LN2_HI = float.fromhex("0x1.62e42feep-1")
+_LN2_LO = float.fromhex("0x1.a39ef35793c76p-33")
+#: exp(r) = sum of r^k / k!, k = 0..12 (truncation below 2e-16 for |r| <= ln(2) / 2).
+_EXP = tuple(1.0 / math.factorial(k) for k in range(13))
+
+
+@inline
+def exp_normal(x: float) -> float:
+    r"""Exponential of a float64 x in [-708, 709] (normal results), to about 3 ulp.
+
+    .. math:: e^x = 2^k e^r, \qquad k = \lfloor x / \ln 2 + 1/2 \rfloor, \quad
+              r = x - k \ln 2 \in [-\ln 2 / 2, \ln 2 / 2]
+
+    with :math:`e^r` by its Taylor series to :math:`r^{12}` and :math:`2^k` built from
+    its exponent bits. Outside that range the result is wrong (no check: the caller
+    clamps).
+    """
+    k = math.floor(x * _LOG2_E + 0.5)
+    r = (x - k * _LN2_HI) - k * _LN2_LO
+    scale = np.uint64(np.int64(k) + np.int64(1023)) << np.uint64(52)
+    return horner(_EXP, r) * np.uint64(scale).view(np.float64)
 
 
 @inline

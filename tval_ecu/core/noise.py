@@ -1,47 +1,63 @@
-r"""Gaussian draws for the particle filter, generated in a compiled loop.
+r"""Gaussian and exponential draws for the particle filter, generated in compiled loops.
 
 numpy's ``Generator.standard_normal`` costs about 10 ns per draw on the ECU's machine,
-and the filter needs 30,000 normals every cycle and 100,000 on a resampling cycle (0.3
-and 1.1 ms at 10,000 particles). Here the normals come from a counter-based generator
-in a vectorised loop, keyed by the caller's seeded ``numpy.random.Generator``: every call
-takes one 64-bit key from it, so the sequence of draws is still determined by the seed
-alone, and two calls never reuse a key's stream.
+and the filter needs 30,000 normals every cycle and 100,000 on a resampling cycle. Here
+the draws come from a counter-based generator in a vectorised loop, keyed by the
+caller's seeded ``numpy.random.Generator``: every call takes one 64-bit key from it, so
+the sequence of draws is still determined by the seed alone, and two calls never reuse
+a key's stream.
 
-- **Uniforms**: SplitMix64 (Steele, Lea and Flood 2014) of the counter,
-  :math:`z_i = \mathrm{mix}(k + (i + 1)\gamma)` with :math:`\gamma` = 0x9E3779B97F4A7C15;
-  the top 53 bits give :math:`u_i = (\lfloor z_i / 2^{11} \rfloor + 1)\,2^{-53}
-  \in (0, 1]`. This is the SplitMix64 generator started at the key (it passes
-  BigCrush). Two keys' streams of n draws overlap with probability about
-  :math:`2n/2^{64}`.
-- **Normals**: Box-Muller, :math:`z_{2i} = r\cos\theta`, :math:`z_{2i+1} = r\sin\theta`,
-  :math:`r = \sqrt{-2 \ln u_{2i}}`, :math:`\theta = \pi (2 u_{2i+1} - 1)`, with the
-  sine and cosine of :mod:`.jit` and the logarithm below (70,000 normals in 0.18 ms
-  here, numpy's ziggurat 0.84 ms).
+- **Bits**: SplitMix64 (Steele, Lea and Flood 2014) of the counter,
+  :math:`z_i = \mathrm{mix}(k + (i + 1)\gamma)` with :math:`\gamma` = 0x9E3779B97F4A7C15:
+  the SplitMix64 generator started at the key (it passes BigCrush). Two keys' streams
+  of n outputs overlap with probability about :math:`2n/2^{64}`.
+- **Uniforms**, float32: each output gives two, from its top 24 bits and the next 24,
+  :math:`u = (b + 1)\,2^{-24} \in (0, 1]`.
+- **Normals**, float32: Box-Muller on the two uniforms of output i,
+  :math:`z_{2i} = r\cos\theta`, :math:`z_{2i+1} = r\sin\theta`,
+  :math:`r = \sqrt{-2 \ln u_1}`, :math:`\theta = \pi (2 u_2 - 1)`, with the float32
+  sine and cosine of :mod:`.jit` and the logarithm below.
+- **Exponentials**, float32: :math:`-\ln u` of the first uniform of output i (the
+  Metropolis-Hastings test :math:`\ln u < \Delta` is :math:`-E < \Delta`).
+
+Float32 rather than float64 because these draws only jitter the particles and decide
+the moves: their 24-bit resolution and the normals' tail, cut at
+:math:`\sqrt{2 \cdot 24 \ln 2} = 5.8` standard deviations (a probability of 7e-9 per
+draw), are far below what the filter resolves, and in float32 they cost half as much
+(100,000 normals in about 80 us here).
 
 ``tests/test_noise.py`` checks the moments, the distribution (Kolmogorov-Smirnov) and the
-independence of keys.
+independence of neighbouring draws and of keys.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core import jit
 
-FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
+#: numpy's float32 conversion, typed as float for the kernels' annotations.
+_f32 = cast(Callable[[object], float], np.float32)
 
 _GAMMA = np.uint64(0x9E3779B97F4A7C15)
 _MIX1 = np.uint64(0xBF58476D1CE4E5B9)
 _MIX2 = np.uint64(0x94D049BB133111EB)
-_MANTISSA = np.uint64((1 << 52) - 1)
-_ONE_BITS = np.uint64(1023 << 52)
-_LN2 = math.log(2.0)
-_SQRT2 = math.sqrt(2.0)
-#: artanh(s) / s = sum of s^(2k) / (2k + 1), k = 0..7.
-_ARTANH = tuple(1.0 / (2 * k + 1) for k in range(8))
+_MANTISSA = np.uint32((1 << 23) - 1)
+_ONE_BITS = np.uint32(127 << 23)
+_BITS_24 = np.uint64((1 << 24) - 1)
+_TWO_TO_MINUS_24 = _f32(2.0**-24)
+_LN2 = _f32(math.log(2.0))
+_SQRT2 = _f32(math.sqrt(2.0))
+_HALF, _ONE, _TWO = _f32(0.5), _f32(1.0), _f32(2.0)
+_PI = _f32(math.pi)
+#: artanh(s) / s = sum of s^(2k) / (2k + 1), k = 0..4.
+_ARTANH = tuple(_f32(1.0 / (2 * k + 1)) for k in range(5))
 
 
 def draw_key(rng: np.random.Generator) -> np.uint64:
@@ -59,47 +75,47 @@ def bits(key: np.uint64, counter: np.uint64) -> np.uint64:
 
 
 @jit.inline
-def uniform(key: np.uint64, counter: np.uint64) -> float:
-    r"""Draw number ``counter`` of ``key``'s stream, uniform on (0, 1] (module docstring)."""
+def uniform_pair(key: np.uint64, counter: np.uint64) -> tuple[float, float]:
+    r"""The two float32 uniforms on (0, 1] of output ``counter`` of ``key`` (module docstring)."""
     z = bits(key, counter)
-    return float((z >> np.uint64(11)) + np.uint64(1)) * (1.0 / 9007199254740992.0)
+    u1 = _f32((z >> np.uint64(40)) + np.uint64(1)) * _TWO_TO_MINUS_24
+    u2 = _f32(((z >> np.uint64(16)) & _BITS_24) + np.uint64(1)) * _TWO_TO_MINUS_24
+    return u1, u2
 
 
 @jit.inline
 def log_positive(x: float) -> float:
-    r"""Natural logarithm of a positive, normal float64.
-
-    The error is below 1.2e-14 (relative where :math:`|\ln x| > 1`):
+    r"""Natural logarithm of a positive, normal float32, to float32's rounding.
 
     .. math::
 
         \ln x = e \ln 2 + 2\,\mathrm{artanh}\,s, \qquad s = \frac{m - 1}{m + 1},
         \qquad x = m\,2^e,\ m \in [1/\sqrt2, \sqrt2)
 
-    with the artanh series to :math:`s^{15}` (:math:`|s| \le 0.172`).
+    with the artanh series to :math:`s^{9}` (:math:`|s| \le 0.172`; the next term is
+    below 1e-9).
     """
-    bits = np.float64(x).view(np.uint64)
-    e = float(np.int64(bits >> np.uint64(52)) - 1023)
-    m = np.uint64((bits & _MANTISSA) | _ONE_BITS).view(np.float64)
+    b = np.float32(x).view(np.uint32)
+    e = _f32(np.int32(b >> np.uint32(23)) - np.int32(127))
+    m: float = np.uint32((b & _MANTISSA) | _ONE_BITS).view(np.float32)  # type: ignore[assignment]
     if m > _SQRT2:
-        m = 0.5 * m
-        e += 1.0
-    s = (m - 1.0) / (m + 1.0)
-    return e * _LN2 + 2.0 * s * jit.horner(_ARTANH, s * s)
+        m = _HALF * m
+        e += _ONE
+    s = (m - _ONE) / (m + _ONE)
+    return e * _LN2 + _TWO * s * jit.horner(_ARTANH, s * s)
 
 
 @jit.inline
-def normal_pair(key: np.uint64, pair: np.uint64) -> tuple[float, float]:
-    """Normals number 2 ``pair`` and 2 ``pair`` + 1 of ``key``'s stream (Box-Muller)."""
-    u1 = uniform(key, np.uint64(2) * pair)
-    u2 = uniform(key, np.uint64(2) * pair + np.uint64(1))
-    r = math.sqrt(-2.0 * log_positive(u1))
-    s, c = jit.sin_cos(math.pi * (2.0 * u2 - 1.0), jit.F64)
+def normal_pair(key: np.uint64, counter: np.uint64) -> tuple[float, float]:
+    """The two float32 normals of output ``counter`` of ``key`` (Box-Muller)."""
+    u1, u2 = uniform_pair(key, counter)
+    r = math.sqrt(-_TWO * log_positive(u1))
+    s, c = jit.sin_cos(_PI * (_TWO * u2 - _ONE), jit.F32)
     return r * c, r * s
 
 
 @jit.kernel
-def _fill_normal(key: np.uint64, out: FloatArray) -> None:
+def _fill_normal(key: np.uint64, out: Float32Array) -> None:
     n = out.shape[0]
     half = n // 2
     for i in range(half):
@@ -111,19 +127,19 @@ def _fill_normal(key: np.uint64, out: FloatArray) -> None:
 
 
 @jit.kernel
-def _fill_uniform(key: np.uint64, out: FloatArray) -> None:
+def _fill_exponential(key: np.uint64, out: Float32Array) -> None:
     for i in range(out.shape[0]):
-        out[i] = uniform(key, np.uint64(i))
+        out[i] = -log_positive(uniform_pair(key, np.uint64(i))[0])
 
 
-def _flat(out: FloatArray) -> FloatArray:
-    if out.dtype != np.float64 or not out.flags.c_contiguous:
-        raise ValueError("out must be a C-contiguous float64 array")
+def _flat(out: Float32Array) -> Float32Array:
+    if out.dtype != np.float32 or not out.flags.c_contiguous:
+        raise ValueError("out must be a C-contiguous float32 array")
     return out.reshape(-1)
 
 
-def standard_normal(rng: np.random.Generator, out: FloatArray) -> FloatArray:
-    """Fill ``out`` (a C-contiguous float64 array, any shape) with standard normals.
+def standard_normal(rng: np.random.Generator, out: Float32Array) -> Float32Array:
+    """Fill ``out`` (a C-contiguous float32 array, any shape) with standard normals.
 
     One key is taken from ``rng``; returns ``out``.
     """
@@ -131,7 +147,7 @@ def standard_normal(rng: np.random.Generator, out: FloatArray) -> FloatArray:
     return out
 
 
-def uniform_01(rng: np.random.Generator, out: FloatArray) -> FloatArray:
-    """Fill ``out`` (C-contiguous float64) with uniforms on (0, 1]; one key from ``rng``."""
-    _fill_uniform(draw_key(rng), _flat(out))
+def standard_exponential(rng: np.random.Generator, out: Float32Array) -> Float32Array:
+    """Fill ``out`` (C-contiguous float32) with Exp(1) draws; one key from ``rng``."""
+    _fill_exponential(draw_key(rng), _flat(out))
     return out

@@ -107,9 +107,43 @@ def mu_and_slope_1(
     """
     bk = B * kappa
     atan_bk, d_atan_bk = jit.atan_and_slope(bk, c)
-    phi = bk - E * (bk - atan_bk)
-    dphi = B * (c.one - E + E * d_atan_bk)
+    phi, dphi = _phi_1(bk, atan_bk, d_atan_bk, B, E, c)
     atan_phi, d_atan_phi = jit.atan_and_slope(phi, c)
+    return _mu_slope(atan_phi, d_atan_phi, dphi, C, D, c)
+
+
+@jit.inline
+def mu_and_slope_2(
+    kappa_1: float, kappa_2: float, B: float, C: float, D: float, E: float, c: jit.Real
+) -> tuple[float, float, float, float]:
+    """:func:`mu_and_slope_1` at two slips of one tyre (the model's two axles).
+
+    Each pair of arctangents shares one division (:func:`.jit.atan_and_slope_2`).
+    Returns (mu_1, slope_1, mu_2, slope_2).
+    """
+    bk_1, bk_2 = B * kappa_1, B * kappa_2
+    atan_1, d_atan_1, atan_2, d_atan_2 = jit.atan_and_slope_2(bk_1, bk_2, c)
+    phi_1, dphi_1 = _phi_1(bk_1, atan_1, d_atan_1, B, E, c)
+    phi_2, dphi_2 = _phi_1(bk_2, atan_2, d_atan_2, B, E, c)
+    atan_1, d_atan_1, atan_2, d_atan_2 = jit.atan_and_slope_2(phi_1, phi_2, c)
+    mu_1, slope_1 = _mu_slope(atan_1, d_atan_1, dphi_1, C, D, c)
+    mu_2, slope_2 = _mu_slope(atan_2, d_atan_2, dphi_2, C, D, c)
+    return mu_1, slope_1, mu_2, slope_2
+
+
+@jit.inline
+def _phi_1(
+    bk: float, atan_bk: float, d_atan_bk: float, B: float, E: float, c: jit.Real
+) -> tuple[float, float]:
+    # phi and d phi / d kappa (mu_and_slope).
+    return bk - E * (bk - atan_bk), B * (c.one - E + E * d_atan_bk)
+
+
+@jit.inline
+def _mu_slope(
+    atan_phi: float, d_atan_phi: float, dphi: float, C: float, D: float, c: jit.Real
+) -> tuple[float, float]:
+    # mu = D sin(C atan phi) and its slope (mu_and_slope).
     s, co = jit.sin_cos(C * atan_phi, c)
     return D * s, D * co * C * d_atan_phi * dphi
 

@@ -58,18 +58,22 @@ Two choices the paper leaves open, measured in ``docs/controller.md``:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
 
-from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
-from tval_ecu.core.tyre import mu_particles, slip_ratio
+from tval_ecu.core import jit
+from tval_ecu.core.estimator.model import LongitudinalModel, StepConstants, step_1
+from tval_ecu.core.tyre import mu_and_slope_1
 
 FloatArray = npt.NDArray[np.float64]
 
 _D_ROW = 5
+#: Cost term, in units of the peak force D Fz_r, of a rollout that is not finite.
+_BLOWUP_COST = 10.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -167,62 +171,192 @@ def dcee_action(
     m = sub.shape[1]
     lo, hi = torque_limits_nm
     step_lo, step_hi = rear_prev_nm - max_step_nm, rear_prev_nm + max_step_nm
-    cands = np.clip(rear_prev_nm + np.asarray(increments_nm), max(lo, step_lo), min(hi, step_hi))
+    low, high = max(lo, step_lo), min(hi, step_hi)
+    cands = np.array([min(max(rear_prev_nm + inc, low), high) for inc in increments_nm])
     k = cands.size
     # The rollouts in float32 (module docstring): the candidates are compared, not kept.
-    x = np.tile(sub.astype(rollout_dtype), (1, k))
-    rear = np.repeat(cands.astype(rollout_dtype), m)
     # The first cycle in fine sub-steps, the rest of the horizon in a few long, linearly
     # implicit steps (stable, and exact at the wheel's equilibrium).
-    pred = PredictOutput(*(np.empty(k * m, dtype=rollout_dtype) for _ in range(3)))
-    h = period_s / substeps
-    for _ in range(substeps):
-        model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, h, pred)
+    real = np.dtype(rollout_dtype).type
     rest = horizon_s - period_s
-    if rest > 0.0 and horizon_steps > 0:
-        for _ in range(horizon_steps):
-            model.predict(x, front_nm, rear, fz_front_n, fz_rear_n, rest / horizon_steps, pred)
-    observed = x[1:3]
-    D = x[5]
-    kappa_r = slip_ratio(x[2], x[0], model.radius_m)
-    force = mu_particles(kappa_r, x[3], x[4], D, x[6]) * fz_rear_n
-    err = np.abs(force - D * fz_rear_n)
-    finite = np.isfinite(err)
-    if not finite.all():
-        err[~finite] = np.abs(D[~finite]) * fz_rear_n * 10.0
-    costs = err.reshape(k, m) @ w
-    best = int(np.argmin(costs))
-    block = slice(best * m, (best + 1) * m)
-
-    d = sub[_D_ROW]
-    s2_now = _weighted_var(d, w) * fz_rear_n * fz_rear_n
-    r_axle = 0.5 * wheel_variance_rad2_s2
-    wf, wr = observed[0, block], observed[1, block]
-    ll = -((wf - float(w @ wf)) ** 2 + (wr - float(w @ wr)) ** 2) / (2.0 * r_axle)
-    ll = np.where(np.isfinite(ll), ll, -np.inf)
-    top = float(np.max(ll))
-    if np.isfinite(top):
-        w_pred = w * np.exp(ll - top)
-        w_pred /= w_pred.sum()
-    else:
-        w_pred = w
-    s2_pred = _weighted_var(d, w_pred) * fz_rear_n * fz_rear_n
-    f_best = force[block]
-    v_best = x[0, block]
-    ok = np.isfinite(f_best) & np.isfinite(v_best)
-    wo = w[ok] / max(float(w[ok].sum()), 1e-300)
+    long_steps = horizon_steps if rest > 0.0 and horizon_steps > 0 else 0
+    states = np.empty((3, k * m), dtype=real)
+    force, err = np.empty(k * m, dtype=real), np.empty(k * m, dtype=real)
+    _rollouts_kernel(
+        np.ascontiguousarray(sub, dtype=real),
+        cands.astype(real),
+        real(front_nm),
+        real(fz_front_n),
+        real(fz_rear_n),
+        real(period_s / substeps),
+        substeps,
+        real(rest / horizon_steps) if long_steps else real(0.0),
+        long_steps,
+        real(_BLOWUP_COST),
+        model.step_constants(np.dtype(real)),
+        jit.real_of(np.dtype(real)),
+        states,
+        force,
+        err,
+    )
+    costs = np.empty(k)
+    summary = np.empty(4)
+    best = int(
+        _choose_kernel(
+            states, force, err, w, np.ascontiguousarray(sub[_D_ROW]), float(fz_rear_n),
+            0.5 * wheel_variance_rad2_s2, costs, summary,
+        )
+    )  # fmt: skip
+    rear_force, speed, s2_now, s2_pred = summary
     return DceeResult(
         rear_torque_nm=float(cands[best]),
         increment_nm=float(cands[best] - rear_prev_nm),
         costs_n=costs,
-        rear_force_n=float(wo @ f_best[ok]) if ok.any() else 0.0,
-        speed_m_s=float(wo @ v_best[ok]) if ok.any() else float(w @ sub[0]),
-        s2_now_n2=s2_now,
-        s2_pred_n2=s2_pred,
+        rear_force_n=float(rear_force),
+        speed_m_s=float(speed) if math.isfinite(speed) else float(w @ sub[0]),
+        s2_now_n2=float(s2_now),
+        s2_pred_n2=float(s2_pred),
     )
 
 
-def _weighted_var(values: FloatArray, weights: FloatArray) -> float:
-    mean = float(weights @ values)
-    d = values - mean
-    return float(weights @ (d * d))
+@jit.kernel
+def _choose_kernel(
+    states: FloatArray,
+    force: FloatArray,
+    err: FloatArray,
+    w: FloatArray,
+    d: FloatArray,
+    fz_r: float,
+    r_axle: float,
+    costs: FloatArray,
+    summary: FloatArray,
+) -> int:
+    r"""The candidates' costs, the choice and what it predicts (module docstring).
+
+    ``costs[j]`` :math:`= \sum_i W^i e_{jm+i}`; returns the first j of least cost. Then
+    for that candidate, in ``summary``: the expected rear force and speed over the
+    rollouts that stayed finite (NaN speed if none did), :math:`S^2_k` and
+    :math:`S^2_{k+1|k}` (the belief reweighted by the predicted observation of both
+    axles' wheel speeds at their expected value, noise ``r_axle`` each; where that is
+    not finite, the belief itself).
+    """
+    m = w.shape[0]
+    best = 0
+    for j in range(costs.shape[0]):
+        total = 0.0
+        for i in range(m):
+            total += w[i] * np.float64(err[j * m + i])
+        costs[j] = total
+        if total < costs[best]:
+            best = j
+    base = best * m
+    s2_now = _weighted_var(d, w, 1.0) * fz_r * fz_r
+    mean_f = mean_r = 0.0
+    for i in range(m):
+        mean_f += w[i] * np.float64(states[1, base + i])
+        mean_r += w[i] * np.float64(states[2, base + i])
+    # Log-likelihood of the predicted observation, its maximum, and the reweighting.
+    top = -np.inf
+    ll = np.empty(m)
+    for i in range(m):
+        df = np.float64(states[1, base + i]) - mean_f
+        dr = np.float64(states[2, base + i]) - mean_r
+        value = -(df * df + dr * dr) / (2.0 * r_axle)
+        ll[i] = value if math.isfinite(value) else -np.inf
+        top = max(top, ll[i])
+    if math.isfinite(top):
+        w_pred = np.empty(m)
+        total = 0.0
+        for i in range(m):
+            shifted = ll[i] - top
+            w_pred[i] = w[i] * jit.exp_normal(shifted) if shifted > -700.0 else 0.0
+            total += w_pred[i]
+        s2_pred = _weighted_var(d, w_pred, 1.0 / total) * fz_r * fz_r
+    else:
+        s2_pred = s2_now
+    kept = force_sum = speed_sum = 0.0
+    for i in range(m):
+        f, v = np.float64(force[base + i]), np.float64(states[0, base + i])
+        if math.isfinite(f) and math.isfinite(v):
+            kept += w[i]
+            force_sum += w[i] * f
+            speed_sum += w[i] * v
+    scale = 1.0 / max(kept, 1e-300)
+    summary[0] = force_sum * scale if kept > 0.0 else 0.0
+    summary[1] = speed_sum * scale if kept > 0.0 else np.nan
+    summary[2] = s2_now
+    summary[3] = s2_pred
+    return best
+
+
+@jit.inline
+def _weighted_var(values: FloatArray, weights: FloatArray, scale: float) -> float:
+    # Variance of values under weights * scale (weights summing to 1 / scale).
+    mean = 0.0
+    for i in range(values.shape[0]):
+        mean += weights[i] * values[i]
+    mean *= scale
+    var = 0.0
+    for i in range(values.shape[0]):
+        dv = values[i] - mean
+        var += weights[i] * dv * dv
+    return var * scale
+
+
+@jit.kernel
+def _rollouts_kernel(
+    sub: FloatArray,
+    rear_nm: FloatArray,
+    front_nm: float,
+    fz_f: float,
+    fz_r: float,
+    h_fine: float,
+    fine_steps: int,
+    h_long: float,
+    long_steps: int,
+    blowup: float,
+    k: StepConstants,
+    c: jit.Real,
+    states: FloatArray,
+    force: FloatArray,
+    err: FloatArray,
+) -> None:
+    r"""Every candidate's rollout of the subsample, and its rear force and cost term.
+
+    Candidate j's copy of particle i is column :math:`j m + i` of ``states`` (v,
+    :math:`\omega_f`, :math:`\omega_r`; the parameters are read from ``sub``, not
+    copied). After ``fine_steps`` steps of ``h_fine`` and ``long_steps`` of ``h_long``
+    (:func:`~tval_ecu.core.estimator.model.step_1`): the rear force per wheel
+    :math:`F_r = \mu(\kappa_r) F_{z,r}` and the cost term :math:`|F_r - D F_{z,r}|`, or
+    ``blowup`` :math:`|D| F_{z,r}` where the rollout is not finite (a candidate that
+    blows up is not preferred).
+    """
+    m = sub.shape[1]
+    for j in range(rear_nm.shape[0]):
+        for i in range(m):
+            states[0, j * m + i] = sub[0, i]
+            states[1, j * m + i] = sub[1, i]
+            states[2, j * m + i] = sub[2, i]
+    for s in range(fine_steps + long_steps):
+        h = h_fine if s < fine_steps else h_long
+        for j in range(rear_nm.shape[0]):
+            tr = rear_nm[j]
+            for i in range(m):
+                col = j * m + i
+                v, wf, wr, _, _, _ = step_1(
+                    states[0, col], states[1, col], states[2, col],
+                    sub[3, i], sub[4, i], sub[5, i], sub[6, i],
+                    front_nm, tr, fz_f, fz_r, h, k, c,
+                )  # fmt: skip
+                states[0, col] = v
+                states[1, col] = wf
+                states[2, col] = wr
+    for j in range(rear_nm.shape[0]):
+        for i in range(m):
+            col = j * m + i
+            v, wr, D = states[0, col], states[2, col], sub[5, i]
+            kappa = (wr * k.radius_m - v) / max(abs(v), k.slip_floor_m_s)
+            f = mu_and_slope_1(kappa, sub[3, i], sub[4, i], D, sub[6, i], c)[0] * fz_r
+            e = abs(f - D * fz_r)
+            force[col] = f
+            err[col] = e if math.isfinite(e) else abs(D) * fz_r * blowup

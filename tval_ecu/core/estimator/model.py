@@ -44,12 +44,13 @@ solve is done in closed form per particle (J is an arrow matrix).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core import jit
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_1
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_2
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -67,6 +68,22 @@ class PredictOutput:
     accel_m_s2: FloatArray
 
 
+class StepConstants(NamedTuple):
+    """The vehicle's constants of :func:`step_1`, in the kernel's floating-point type."""
+
+    radius_m: float
+    mass_kg: float
+    inertia_kg_m2: float
+    drag_k: float
+    """Drag factor 0.5 rho C_d A (kg/m)."""
+    rolling: float
+    """Rolling-resistance coefficient :math:`f_{rr}` (-)."""
+    slip_floor_m_s: float
+    """:data:`~tval_ecu.core.tyre.SLIP_SPEED_FLOOR_M_S`."""
+    small_slip: float
+    """Slip below which the chord is taken as its limit B C D."""
+
+
 class LongitudinalModel:
     """The model above for one vehicle (see the module docstring)."""
 
@@ -78,6 +95,24 @@ class LongitudinalModel:
         self.inertia_kg_m2 = v.inertia_kg_m2
         self.drag_k = 0.5 * v.air_density_kg_m3 * v.drag_area_m2
         self.rolling = v.rolling_resistance_coeff
+        values = (
+            self.radius_m,
+            self.mass_kg,
+            self.inertia_kg_m2,
+            self.drag_k,
+            self.rolling,
+            SLIP_SPEED_FLOOR_M_S,
+            _SMALL_SLIP,
+        )
+        # The kernels take numpy scalars of their type (typed as float for them).
+        self._constants = {
+            np.dtype(kind): StepConstants(*(cast(float, kind(value)) for value in values))
+            for kind in (np.float64, np.float32)
+        }
+
+    def step_constants(self, dtype: np.dtype[Any]) -> StepConstants:
+        """The constants of :func:`step_1` in ``dtype`` (float64 or float32)."""
+        return self._constants[np.dtype(dtype)]
 
     def wheel_loads_n(self, accel_m_s2: float) -> tuple[float, float]:
         r"""Normal load per wheel (front, rear) for a longitudinal acceleration (N).
@@ -99,7 +134,7 @@ class LongitudinalModel:
         self,
         particles: FloatArray,
         torque_front_nm: float,
-        torque_rear_nm: float | FloatArray,
+        torque_rear_nm: float,
         fz_front_n: float,
         fz_rear_n: float,
         dt_s: float,
@@ -110,10 +145,10 @@ class LongitudinalModel:
         Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read);
         ``particles`` must be C-contiguous, float64 (the estimator) or float32 (the DCEE's
         rollouts, :mod:`tval_ecu.core.controller.dcee`); the step is computed in that
-        type. The rear torque is a scalar or one value per particle (the DCEE's
-        candidates). Returns the friction each particle used over the step and its body
+        type. Returns the friction each particle used over the step and its body
         acceleration, in ``out`` where given (preallocated (N,) buffers of the same
-        type), else in new arrays.
+        type), else in new arrays. (The DCEE's candidates, one rear torque each, are
+        rolled out by their own kernel, :mod:`tval_ecu.core.controller.dcee`.)
         """
         if not particles.flags.c_contiguous or particles.shape[0] != 7:
             raise ValueError("particles must be a C-contiguous (7, N) array")
@@ -122,29 +157,17 @@ class LongitudinalModel:
         n = particles.shape[1]
         if out is None:
             out = PredictOutput(*(np.empty(n, dtype=particles.dtype) for _ in range(3)))
-        if isinstance(torque_rear_nm, np.ndarray):
-            if torque_rear_nm.shape != (n,) or not torque_rear_nm.flags.c_contiguous:
-                raise ValueError("torque_rear_nm must be a scalar or a contiguous (N,) array")
-            rear = torque_rear_nm.astype(particles.dtype, copy=False)
-        else:
-            rear = np.full(n, torque_rear_nm, dtype=particles.dtype)
         _predict_kernel(
             particles,
             real(torque_front_nm),
-            rear,
+            real(torque_rear_nm),
             real(fz_front_n),
             real(fz_rear_n),
             real(dt_s),
-            real(self.radius_m),
-            real(self.mass_kg),
-            real(self.inertia_kg_m2),
-            real(self.drag_k),
-            real(self.rolling),
+            self.step_constants(particles.dtype),
             out.mu_front,
             out.mu_rear,
             out.accel_m_s2,
-            real(SLIP_SPEED_FLOOR_M_S),
-            real(_SMALL_SLIP),
             c,
         )
         return out
@@ -206,84 +229,100 @@ def _solve(
     return dv, (hf_wf + c21f * dv) * inv_dfw, (hf_wr + c21r * dv) * inv_drw
 
 
+@jit.inline
+def step_1(
+    v: float,
+    wf: float,
+    wr: float,
+    B: float,
+    C: float,
+    D: float,
+    E: float,
+    torque_front_nm: float,
+    torque_rear_nm: float,
+    fz_f: float,
+    fz_r: float,
+    h: float,
+    k: StepConstants,
+    c: jit.Real,
+) -> tuple[float, float, float, float, float, float]:
+    """One linearly implicit step of one particle (module docstring).
+
+    Returns the new (v, omega_f, omega_r), the friction of each axle at the step's start
+    and the body acceleration f_v there.
+    """
+    R, m, iw, drag_k = k.radius_m, k.mass_kg, k.inertia_kg_m2, k.drag_k
+    floor, small_slip = k.slip_floor_m_s, k.small_slip
+    roll_f = k.rolling * R * fz_f
+    roll_r = k.rolling * R * fz_r
+    av = abs(v)
+    inv_den = c.one / max(av, floor)
+    kappa_f = (wf * R - v) * inv_den
+    kappa_r = (wr * R - v) * inv_den
+    mu_f, s_f, mu_r, s_r = mu_and_slope_2(kappa_f, kappa_r, B, C, D, E, c)
+    force_f = mu_f * fz_f
+    force_r = mu_r * fz_r
+    f_v = (c.two * (force_f + force_r) - drag_k * v * av) / m
+    hf_v = h * f_v
+    hf_wf = h * (torque_front_nm - R * force_f - roll_f) / iw
+    hf_wr = h * (torque_rear_nm - R * force_r - roll_r) / iw
+    # d kappa / d v: -omega R / v^2 above the floor, -1 / floor below it.
+    above = av > floor
+    dk_dv_f = -wf * R * inv_den * inv_den if above else -inv_den
+    dk_dv_r = -wr * R * inv_den * inv_den if above else -inv_den
+    d_drag = h * c.two * drag_k * av / m
+    # First with the tangent slope's stable part (exact for small steps, and
+    # right when a wheel is being loaded towards and past its peak).
+    s_f = max(s_f, c.zero)
+    s_r = max(s_r, c.zero)
+    dv, dwf, dwr = _solve(
+        s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
+        d_drag, h, R, m, iw, c,
+    )  # fmt: skip
+    # A wheel being unloaded (|slip| falling, or slip crossing zero) would
+    # overshoot its equilibrium with the tangent, which underestimates the chord
+    # of the concave curve: there use the chord from the origin, mu / kappa
+    # (B C D at zero slip), which bounds it.
+    bcd = B * C * D
+    small_f = abs(kappa_f) < small_slip
+    small_r = abs(kappa_r) < small_slip
+    kf = c.one if small_f else kappa_f
+    kr = c.one if small_r else kappa_r
+    # One division for the new slip's denominator and both chords.
+    new_den = max(abs(v + dv), floor)
+    q_all = c.one / (new_den * kf * kr)
+    new_inv = q_all * kf * kr
+    q = q_all * new_den  # 1 / (kf kr)
+    new_f = ((wf + dwf) * R - v - dv) * new_inv
+    new_r = ((wr + dwr) * R - v - dv) * new_inv
+    if new_f * kappa_f < kappa_f * kappa_f:
+        s_f = max(s_f, bcd if small_f else mu_f * q * kr)
+    if new_r * kappa_r < kappa_r * kappa_r:
+        s_r = max(s_r, bcd if small_r else mu_r * q * kf)
+    dv, dwf, dwr = _solve(
+        s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
+        d_drag, h, R, m, iw, c,
+    )  # fmt: skip
+    return v + dv, wf + dwf, wr + dwr, mu_f, mu_r, f_v
+
+
 @jit.kernel
 def _predict_kernel(
     x: FloatArray,
     torque_front_nm: float,
-    torque_rear_nm: FloatArray,
+    torque_rear_nm: float,
     fz_f: float,
     fz_r: float,
     h: float,
-    R: float,
-    m: float,
-    iw: float,
-    drag_k: float,
-    rolling: float,
+    k: StepConstants,
     mu_f_out: FloatArray,
     mu_r_out: FloatArray,
     accel_out: FloatArray,
-    floor: float,
-    small_slip: float,
     c: jit.Real,
 ) -> None:
-    """One linearly implicit step of every particle (module docstring), in place."""
-    roll_f = rolling * R * fz_f
-    roll_r = rolling * R * fz_r
+    """One linearly implicit step of every particle (:func:`step_1`), in place."""
     for i in range(x.shape[1]):
-        v, wf, wr = x[0, i], x[1, i], x[2, i]
-        B, C, D, E = x[3, i], x[4, i], x[5, i], x[6, i]
-        av = abs(v)
-        inv_den = c.one / max(av, floor)
-        kappa_f = (wf * R - v) * inv_den
-        kappa_r = (wr * R - v) * inv_den
-        mu_f, s_f = mu_and_slope_1(kappa_f, B, C, D, E, c)
-        mu_r, s_r = mu_and_slope_1(kappa_r, B, C, D, E, c)
-        force_f = mu_f * fz_f
-        force_r = mu_r * fz_r
-        f_v = (c.two * (force_f + force_r) - drag_k * v * av) / m
-        hf_v = h * f_v
-        hf_wf = h * (torque_front_nm - R * force_f - roll_f) / iw
-        hf_wr = h * (torque_rear_nm[i] - R * force_r - roll_r) / iw
-        # d kappa / d v: -omega R / v^2 above the floor, -1 / floor below it.
-        above = av > floor
-        dk_dv_f = -wf * R * inv_den * inv_den if above else -inv_den
-        dk_dv_r = -wr * R * inv_den * inv_den if above else -inv_den
-        d_drag = h * c.two * drag_k * av / m
-        # First with the tangent slope's stable part (exact for small steps, and
-        # right when a wheel is being loaded towards and past its peak).
-        s_f = max(s_f, c.zero)
-        s_r = max(s_r, c.zero)
-        dv, dwf, dwr = _solve(
-            s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
-            d_drag, h, R, m, iw, c,
+        x[0, i], x[1, i], x[2, i], mu_f_out[i], mu_r_out[i], accel_out[i] = step_1(
+            x[0, i], x[1, i], x[2, i], x[3, i], x[4, i], x[5, i], x[6, i],
+            torque_front_nm, torque_rear_nm, fz_f, fz_r, h, k, c,
         )  # fmt: skip
-        # A wheel being unloaded (|slip| falling, or slip crossing zero) would
-        # overshoot its equilibrium with the tangent, which underestimates the chord
-        # of the concave curve: there use the chord from the origin, mu / kappa
-        # (B C D at zero slip), which bounds it.
-        bcd = B * C * D
-        small_f = abs(kappa_f) < small_slip
-        small_r = abs(kappa_r) < small_slip
-        kf = c.one if small_f else kappa_f
-        kr = c.one if small_r else kappa_r
-        # One division for the new slip's denominator and both chords.
-        new_den = max(abs(v + dv), floor)
-        q_all = c.one / (new_den * kf * kr)
-        new_inv = q_all * kf * kr
-        q = q_all * new_den  # 1 / (kf kr)
-        new_f = ((wf + dwf) * R - v - dv) * new_inv
-        new_r = ((wr + dwr) * R - v - dv) * new_inv
-        if new_f * kappa_f < kappa_f * kappa_f:
-            s_f = max(s_f, bcd if small_f else mu_f * q * kr)
-        if new_r * kappa_r < kappa_r * kappa_r:
-            s_r = max(s_r, bcd if small_r else mu_r * q * kf)
-        dv, dwf, dwr = _solve(
-            s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
-            d_drag, h, R, m, iw, c,
-        )  # fmt: skip
-        x[0, i] = v + dv
-        x[1, i] = wf + dwf
-        x[2, i] = wr + dwr
-        mu_f_out[i] = mu_f
-        mu_r_out[i] = mu_r
-        accel_out[i] = f_v

@@ -2,6 +2,8 @@ r"""Sequential Monte Carlo building blocks: weights, ESS, resampling, regulariza
 
 All functions are pure (an explicit ``numpy.random.Generator`` where they draw) and work
 on particles stored as an (n, N) array: one row per dimension, one column per particle.
+The filter's resample-move, which fuses resampling, the kernel's jitter and the
+Metropolis-Hastings step into one compiled pass, is in :mod:`.filter`.
 """
 
 from __future__ import annotations
@@ -12,7 +14,6 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core import jit
-from tval_ecu.core.noise import log_positive, uniform_01
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -29,22 +30,130 @@ def normalized_weights(log_weights: FloatArray) -> FloatArray:
 
     A shifted log-weight at or below :data:`LOG_WEIGHT_FLOOR` gives exactly 0 (its
     weight relative to the best particle is below 1e-304): ``exp`` of such an argument
-    would be a subnormal number, which costs ten times a normal one to produce here.
+    would be a subnormal number, which costs ten times a normal one to produce. The
+    exponential is :func:`~tval_ecu.core.jit.exp_normal`, compiled with the rest.
 
     Raises
     ------
     ValueError
         No finite log-weight (every particle impossible).
     """
-    top = float(np.max(log_weights))
+    shifted = log_weights.astype(np.float64, copy=True)
+    top = float(np.max(shifted))
     if not math.isfinite(top):
         raise ValueError("no particle has a finite log-weight")
-    shifted = log_weights - top
-    np.maximum(shifted, LOG_WEIGHT_FLOOR, out=shifted)
-    w = np.exp(shifted)
-    np.multiply(w, shifted > LOG_WEIGHT_FLOOR, out=w)
-    w /= w.sum()
-    return w
+    out = np.empty_like(shifted)
+    shift_and_normalise(shifted, top, out)
+    return out
+
+
+def add_log_likelihood(log_weights: FloatArray, log_likelihood: FloatArray) -> float:
+    r""":math:`\ell^i \mathrel{+}= \log p(y \mid x^i)` in place; returns :math:`\max_i \ell^i`.
+
+    The maximum is over the finite values (-inf if there is none: every particle is
+    impossible).
+    """
+    return float(_add_and_max(log_weights, log_likelihood))
+
+
+@jit.kernel
+def _add_and_max(log_weights: FloatArray, log_likelihood: FloatArray) -> float:
+    n = log_weights.shape[0]
+    for i in range(n):
+        log_weights[i] += log_likelihood[i]
+    # The maximum in eight partial maxima (independent chains; max is exact, so the
+    # order does not matter). NaN (inf - inf) is never greater.
+    blocks = n // 8
+    m0 = m1 = m2 = m3 = m4 = m5 = m6 = m7 = -np.inf
+    for k in range(blocks):
+        i = 8 * k
+        m0 = _finite_max(m0, log_weights[i])
+        m1 = _finite_max(m1, log_weights[i + 1])
+        m2 = _finite_max(m2, log_weights[i + 2])
+        m3 = _finite_max(m3, log_weights[i + 3])
+        m4 = _finite_max(m4, log_weights[i + 4])
+        m5 = _finite_max(m5, log_weights[i + 5])
+        m6 = _finite_max(m6, log_weights[i + 6])
+        m7 = _finite_max(m7, log_weights[i + 7])
+    top = max(max(max(m0, m1), max(m2, m3)), max(max(m4, m5), max(m6, m7)))
+    for i in range(8 * blocks, n):
+        top = _finite_max(top, log_weights[i])
+    return top
+
+
+@jit.inline
+def _finite_max(m: float, x: float) -> float:
+    return x if (x > m and x < np.inf) else m
+
+
+def shift_and_normalise(log_weights: FloatArray, top: float, weights: FloatArray) -> float:
+    r"""Shift the log-weights by their maximum in place and write the normalised weights.
+
+    :math:`\ell^i \gets \ell^i - \max_j \ell^j` and :math:`W^i` as in
+    :func:`normalized_weights`, into ``weights``. Returns the effective sample size
+    :math:`1 / \sum_i (W^i)^2` (:func:`effective_sample_size`).
+    """
+    return float(_shift_and_normalise(log_weights, top, weights))
+
+
+@jit.kernel
+def _shift_and_normalise(log_weights: FloatArray, top: float, weights: FloatArray) -> float:
+    n = log_weights.shape[0]
+    for i in range(n):
+        shifted = log_weights[i] - top
+        log_weights[i] = shifted
+        # NaN and everything at or below the floor give 0.
+        keep = shifted > LOG_WEIGHT_FLOOR
+        weights[i] = jit.exp_normal(shifted if keep else 0.0) if keep else 0.0
+    scale = 1.0 / _sum(weights)
+    for i in range(n):
+        weights[i] *= scale
+    return 1.0 / _dot(weights, weights)
+
+
+@jit.inline
+def _sum(x: FloatArray) -> float:
+    # In eight partial sums, added in a fixed order (the result does not depend on the
+    # CPU; independent chains, where one would wait for every add).
+    n = x.shape[0]
+    blocks = n // 8
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for k in range(blocks):
+        i = 8 * k
+        s0 += x[i]
+        s1 += x[i + 1]
+        s2 += x[i + 2]
+        s3 += x[i + 3]
+        s4 += x[i + 4]
+        s5 += x[i + 5]
+        s6 += x[i + 6]
+        s7 += x[i + 7]
+    total = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for i in range(8 * blocks, n):
+        total += x[i]
+    return total
+
+
+@jit.inline
+def _dot(a: FloatArray, b: FloatArray) -> float:
+    # sum of a_i b_i in eight partial sums, added in a fixed order (as _sum).
+    n = a.shape[0]
+    blocks = n // 8
+    s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+    for k in range(blocks):
+        i = 8 * k
+        s0 += a[i] * b[i]
+        s1 += a[i + 1] * b[i + 1]
+        s2 += a[i + 2] * b[i + 2]
+        s3 += a[i + 3] * b[i + 3]
+        s4 += a[i + 4] * b[i + 4]
+        s5 += a[i + 5] * b[i + 5]
+        s6 += a[i + 6] * b[i + 6]
+        s7 += a[i + 7] * b[i + 7]
+    total = ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
+    for i in range(8 * blocks, n):
+        total += a[i] * b[i]
+    return total
 
 
 def effective_sample_size(weights: FloatArray) -> float:
@@ -59,23 +168,24 @@ def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> IntArr
     j is copied once per point that falls in its slice of the cumulative weights, so its
     copy count is :math:`\lfloor N W^j \rfloor` or :math:`\lceil N W^j \rceil`.
     """
-    n = weights.size
-    cumulative = np.cumsum(weights)
-    cumulative[-1] = 1.0  # guard the round-off of the sum
-    out = np.empty(n, dtype=np.intp)
-    _systematic_indices(cumulative, rng.random(), out)
+    out = np.empty(weights.size, dtype=np.intp)
+    _systematic_indices(weights, rng.random(), out)
     return out
 
 
 @jit.kernel
-def _systematic_indices(cumulative: FloatArray, u0: float, out: IntArray) -> None:
-    # One merge pass: index i is the first j with cumulative[j] > (u0 + i) / n.
+def _systematic_indices(weights: FloatArray, u0: float, out: IntArray) -> None:
+    # One merge pass over the running sum of the weights (the same additions, in the
+    # same order, as numpy's cumsum): index i is the first j whose cumulative weight
+    # exceeds (u0 + i) / n; the last particle ends the scan (the round-off of the sum).
     n = out.shape[0]
     j = 0
+    cumulative = weights[0]
     for i in range(n):
         position = (u0 + i) / n
-        while j < n - 1 and cumulative[j] <= position:
+        while j < n - 1 and cumulative <= position:
             j += 1
+            cumulative += weights[j]
         out[i] = j
 
 
@@ -96,7 +206,9 @@ def kernel_bandwidth(n_particles: int, n_dims: int) -> float:
     return float(a * n_particles ** (-1.0 / (n_dims + 4)))
 
 
-def weighted_mean_cov(particles: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
+def weighted_mean_cov(
+    particles: FloatArray, weights: FloatArray, scratch: FloatArray | None = None
+) -> tuple[FloatArray, FloatArray]:
     r"""Weighted mean and covariance of an (n, N) cloud.
 
     .. math::
@@ -105,13 +217,15 @@ def weighted_mean_cov(particles: FloatArray, weights: FloatArray) -> tuple[Float
         \Sigma = \sum_i W^i (x^i - \bar x)(x^i - \bar x)^T
                = \sum_i W^i x^i (x^i)^T - \bar x \bar x^T
 
-    from the raw second moments (one weighted copy and one matrix product; three times
-    faster than centring first). The cancellation costs about
-    :math:`10^{-14} \bar x^2` of absolute accuracy (1e-11 for a speed of 30 m/s), far
-    below the filter's variances; the regularization adds a variance floor anyway.
+    from the raw second moments (one weighted copy, into ``scratch`` where given, an
+    (n, N) float64 buffer, and one matrix product; three times faster than centring
+    first). The cancellation costs about :math:`10^{-14} \bar x^2` of absolute accuracy
+    (1e-11 for a speed of 30 m/s), far below the filter's variances; the regularization
+    adds a variance floor anyway.
     """
     mean = particles @ weights
-    cov: FloatArray = (particles * weights) @ particles.T
+    weighted = np.multiply(particles, weights, out=scratch)
+    cov: FloatArray = weighted @ particles.T
     cov -= np.outer(mean, mean)
     return mean, cov
 
@@ -134,8 +248,9 @@ def _weighted_sums(x: FloatArray, w: FloatArray, first: FloatArray, second: Floa
     r""":math:`\sum_i w_i x_{r,i}` and :math:`\sum_i w_i x_{r,i}^2` per row r.
 
     Each sum is kept in eight partial sums over the particles i mod 8, added in a fixed
-    order at the end: eight independent chains that the compiler packs into one vector
-    (the result does not depend on the CPU), where one chain would wait for every add.
+    order at the end (the result does not depend on the CPU): sixteen independent
+    chains of scalar multiply-adds, where one chain would wait for every add. The
+    compiler does not turn these into vector code (that would need reassociation).
     """
     n = w.shape[0]
     blocks = n // 8
@@ -184,48 +299,40 @@ def regularization_factor(cov: FloatArray, floor_sd: FloatArray, bandwidth: floa
 
     A degenerate cloud (a dimension collapsed onto one value) would make :math:`\Sigma`
     singular; ``floor_sd`` (one per dimension) is added to its diagonal as variance so
-    the Cholesky factorisation always exists: :math:`L L^T = h^2 (\Sigma + \mathrm{diag}(s^2))`.
+    the Cholesky factorisation exists: :math:`L L^T = h^2 (\Sigma + \mathrm{diag}(s^2))`.
+    A matrix that still does not factorise (not finite) gives the floor alone,
+    :math:`L = h\,\mathrm{diag}(s)`.
     """
-    regular = cov + np.diag(floor_sd * floor_sd)
-    factor: FloatArray = bandwidth * np.asarray(np.linalg.cholesky(regular), dtype=np.float64)
+    factor = np.empty_like(cov)
+    if not _cholesky_lower(cov, floor_sd, factor):
+        factor[:] = np.diag(floor_sd)
+    factor *= bandwidth
     return factor
 
 
-def metropolis_hastings(
-    current: FloatArray,
-    proposal: FloatArray,
-    log_target_current: FloatArray,
-    log_target_proposal: FloatArray,
-    rng: np.random.Generator,
-) -> npt.NDArray[np.bool_]:
-    r"""Accept or reject each particle's symmetric proposal; moves the accepted ones in place.
-
-    .. math:: \alpha^i = \min\big(1, \exp(\log\pi(x^{*i}) - \log\pi(x^i))\big)
-
-    With a symmetric proposal this kernel leaves :math:`\pi` invariant. ``current`` (n, N)
-    is overwritten where accepted; the accepted mask is returned.
-    """
-    n = current.shape[1]
-    u = uniform_01(rng, np.empty(n))
-    accept = np.empty(n, dtype=np.bool_)
-    _accept_moves(current, proposal, log_target_current, log_target_proposal, u, accept)
-    return accept
-
-
 @jit.kernel
-def _accept_moves(
-    current: FloatArray,
-    proposal: FloatArray,
-    log_target_current: FloatArray,
-    log_target_proposal: FloatArray,
-    u: FloatArray,
-    accept: npt.NDArray[np.bool_],
-) -> None:
-    # log u < log pi(x*) - log pi(x); a proposal with log pi = -inf is never taken.
-    # Two vectorised passes: the decisions, then a select per row.
-    n = u.shape[0]
+def _cholesky_lower(cov: FloatArray, floor_sd: FloatArray, out: FloatArray) -> bool:
+    r"""Cholesky-Banachiewicz factor of :math:`\Sigma + \mathrm{diag}(s^2)` into ``out``.
+
+    .. math:: L_{jj} = \sqrt{A_{jj} - \sum_{k<j} L_{jk}^2}, \qquad
+              L_{ij} = \big(A_{ij} - \sum_{k<j} L_{ik} L_{jk}\big) / L_{jj}
+
+    Returns False where a pivot is not positive and finite.
+    """
+    n = cov.shape[0]
     for i in range(n):
-        accept[i] = log_positive(u[i]) < log_target_proposal[i] - log_target_current[i]
-    for row in range(current.shape[0]):
-        for i in range(n):
-            current[row, i] = proposal[row, i] if accept[i] else current[row, i]
+        for j in range(n):
+            out[i, j] = 0.0
+    for j in range(n):
+        d = cov[j, j] + floor_sd[j] * floor_sd[j]
+        for k in range(j):
+            d -= out[j, k] * out[j, k]
+        if not (d > 0.0 and math.isfinite(d)):
+            return False
+        out[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            a = cov[i, j]
+            for k in range(j):
+                a -= out[i, k] * out[j, k]
+            out[i, j] = a / out[j, j]
+    return True
