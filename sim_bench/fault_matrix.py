@@ -49,8 +49,8 @@ from tval_ecu.core.messages import Mode
 NS_PER_S = 1_000_000_000
 
 #: Base scenario, run length, and the two injection windows (s): the first while the
-#: start-up learning cycle has w1 = 1 (1.33-1.86 s at 1,000 particles), the second once
-#: it has ended (w1 = 0 from 2.86 s).
+#: start-up learning cycle has w1 = 1 (1.43-1.95 s at 1,000 particles), the second once
+#: it has ended (w1 = 0 from 2.94 s).
 BASE_SCENARIO: Final = "short-mixed"
 DURATION_S: Final = 9.5
 WINDOWS_S: Final = ((1.8, 2.8), (6.0, 7.0))

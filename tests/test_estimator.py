@@ -332,13 +332,15 @@ def test_holding_the_rear_wheel_at_its_peak_identifies_d_within_5_percent_in_hal
     also leave the curve's shape open: some seeds settle on a curve with the right peak
     but the wrong shape (C at the box edge, 1.7), whose friction at the held slip reads
     0.75-0.89 of the truth, and once in a while on a lower peak. Measured over seeds
-    1..16 with the compiled filter (float32 draws of ``tval_ecu.core.noise``): D inside
-    the 5 % band within 0.5 s and within 6 % at the end for 16 of 16 seeds on every
-    surface; final error dry -4.5..+2.4 %, wet +1.2..+3.4 %, snow +1.4..+3.8 %; the
-    friction at the held slip within 5 % on 9 of 16 dry seeds (1 of seeds 1..4) and all
-    wet and snow ones. (The previous filter, float64 draws: D 15 of 16 dry, friction 10
-    of 16.) So D is checked on three seeds in four per surface, the friction on three in
-    four on wet and snow and on one in four on dry, and the belief's contraction on all.
+    1..16 with this filter (float32 draws, the move deferred by one step): D inside the
+    5 % band within 0.5 s and within 6 % at the end for 14 of 16 dry seeds (seed 2
+    settles at -9.3 %, seed 12 at -6.2 %), 16 of 16 wet and snow; final error dry
+    -9.3..+2.4 %, wet -5.8..+3.4 %, snow +1.3..+5.0 %; the friction at the held slip
+    within 5 % on 13 of 16 dry seeds, 15 of 16 wet and 16 of 16 snow. (The previous
+    filter: D 15 of 16 dry, friction 10 of 16 dry; with float32 draws but the move in
+    the same step, D 16 of 16, friction 9 of 16 dry.) So D and the friction are checked
+    on three seeds in four per surface, except the friction on dry, on two in four, and
+    the belief's contraction on all.
     """
     friction_ok = 0
     d_ok = 0
@@ -358,7 +360,7 @@ def test_holding_the_rear_wheel_at_its_peak_identifies_d_within_5_percent_in_hal
         assert final.peak_mu_std < 0.25 * estimates[0].peak_mu_std
         friction_ok += abs(final.mu_rear / -tyre.D - 1.0) <= 0.05
     assert d_ok >= 3
-    assert friction_ok >= (1 if surface == "dry" else 3)
+    assert friction_ok >= (2 if surface == "dry" else 3)
 
 
 def test_estimator_flags_reach_the_ecu_status():

@@ -16,15 +16,15 @@ from tval_ecu.core.tyre import mu, mu_and_slope, mu_and_slope_1, mu_particles
 
 
 @jit.kernel
-def _atan_many(x, out_atan, out_slope):
+def _atan_many(x, out_atan, out_slope, c=jit.F64):
     for i in range(x.shape[0]):
-        out_atan[i], out_slope[i] = jit.atan_and_slope(x[i], jit.F64)
+        out_atan[i], out_slope[i] = jit.atan_and_slope(x[i], c)
 
 
 @jit.kernel
-def _sin_cos_many(y, out_sin, out_cos):
+def _sin_cos_many(y, out_sin, out_cos, c=jit.F64):
     for i in range(y.shape[0]):
-        out_sin[i], out_cos[i] = jit.sin_cos(y[i], jit.F64)
+        out_sin[i], out_cos[i] = jit.sin_cos(y[i], c)
 
 
 @jit.kernel
@@ -136,25 +136,13 @@ def test_float32_polynomials_reach_float32_rounding():
     x = np.concatenate([np.linspace(-3.0, 3.0, 60_001), np.geomspace(1e-6, 1e6, 5_001)])
     x = np.concatenate([x, -x]).astype(np.float32)
     a, s = np.empty_like(x), np.empty_like(x)
-    _atan_many_32(x, a, s)
+    _atan_many(x, a, s, jit.F32)
     assert np.max(np.abs(a - np.arctan(x.astype(np.float64)))) < 3e-7
     y = np.linspace(-np.pi, np.pi, 200_001).astype(np.float32)
     sn, cs = np.empty_like(y), np.empty_like(y)
-    _sin_cos_many_32(y, sn, cs)
+    _sin_cos_many(y, sn, cs, jit.F32)
     assert np.max(np.abs(sn - np.sin(y.astype(np.float64)))) < 5e-7
     assert np.max(np.abs(cs - np.cos(y.astype(np.float64)))) < 5e-7
-
-
-@jit.kernel
-def _atan_many_32(x, out_a, out_s):
-    for i in range(x.shape[0]):
-        out_a[i], out_s[i] = jit.atan_and_slope(x[i], jit.F32)
-
-
-@jit.kernel
-def _sin_cos_many_32(y, out_s, out_c):
-    for i in range(y.shape[0]):
-        out_s[i], out_c[i] = jit.sin_cos(y[i], jit.F32)
 
 
 @jit.kernel
@@ -175,3 +163,36 @@ def test_exponential_over_the_normal_range():
 @jit.kernel
 def _exp_one(x):
     return jit.exp_normal(x)
+
+
+_WARM_UP_SCRIPT = textwrap.dedent(
+    """
+    import importlib, pkgutil, sys
+    import numba
+    import tval_ecu.core
+    from tval_ecu.core.step import warm_up_kernels
+    from tval_ecu.vehicle import load_vehicle
+    warm_up_kernels(load_vehicle())
+    missing = []
+    for info in pkgutil.walk_packages(tval_ecu.core.__path__, "tval_ecu.core."):
+        module = importlib.import_module(info.name)
+        for name, obj in vars(module).items():
+            inlined = getattr(obj, "targetoptions", {}).get("inline") == "always"
+            if isinstance(obj, numba.core.registry.CPUDispatcher) and not inlined:
+                if obj.__module__ == info.name and not obj.signatures:
+                    missing.append(info.name + "." + name)
+    sys.stdout.write(" ".join(sorted(missing)))
+    """
+)
+
+
+def test_the_warm_up_runs_every_kernel_of_the_core():
+    """No ECU cycle compiles (or loads) a kernel: the warm-up has called each one."""
+    done = subprocess.run(
+        [sys.executable, "-c", _WARM_UP_SCRIPT],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    )
+    assert done.stdout == ""

@@ -103,4 +103,4 @@ def test_fill_takes_only_contiguous_float32():
     with pytest.raises(ValueError, match="C-contiguous float32"):
         noise.standard_normal(np.random.default_rng(0), np.empty((3, 4), np.float32)[:, ::2])
     with pytest.raises(ValueError, match="C-contiguous float32"):
-        noise.standard_exponential(np.random.default_rng(0), np.empty(4))
+        noise.standard_exponential(np.random.default_rng(0), np.empty(4))  # type: ignore[arg-type]

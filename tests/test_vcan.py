@@ -121,6 +121,8 @@ def _slow_setup(tmp_path):
 
 
 def test_ecu_and_bench_in_two_processes_on_vcan0_with_candump_and_cansend(tmp_path):
+    # The guest's ECU compiles its kernels under emulation before its first frame
+    # (nothing is cached for the emulated CPU): about 3 of the guest's minutes here.
     slow_dbc, config, scenario, bad_crc, wrong_dlc = _slow_setup(tmp_path)
     result, out = _guest(
         tmp_path,
@@ -131,6 +133,7 @@ def test_ecu_and_bench_in_two_processes_on_vcan0_with_candump_and_cansend(tmp_pa
         str(scenario),
         bad_crc,
         wrong_dlc,
+        timeout=900,
     )
     assert result.returncode == 0, (result.stdout[-2000:], result.stderr[-3000:])
     ecu = json.loads((out / "ecu.json").read_text())

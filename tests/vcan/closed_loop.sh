@@ -12,11 +12,12 @@ CANDUMP=$!
 .venv/bin/tval-ecu --interface socketcan --channel vcan0 --dbc "$DBC" --config "$CFG" \
     > "$OUT/ecu.json" 2> "$OUT/ecu.err" &
 ECU=$!
-# Wait until candump has seen a frame with ID $1 (from $2), at most 300 s.
+# Wait until candump has seen a frame with ID $1 (from $2), at most 600 s (the ECU
+# compiles its kernels under emulation first: about 3 minutes, 2x either way).
 wait_for() {
     i=0
     until grep -q " $1#" "$OUT/candump.log" 2>/dev/null; do
-        i=$((i + 1)); [ $i -gt 600 ] && { echo "no $2 frame after 300 s" >&2; exit 3; }
+        i=$((i + 1)); [ $i -gt 1200 ] && { echo "no $2 frame after 600 s" >&2; exit 3; }
         sleep 0.5
     done
 }

@@ -19,7 +19,10 @@ calls no library function and has no division check, so every kernel is compiled
 The compiled code is cached on disk (numba's ``cache=True``, in ``__pycache__`` next
 to the source or under ``NUMBA_CACHE_DIR``), so only the first process after an
 install pays the compilation (about 6 s); :func:`tval_ecu.core.step.warm_up_kernels`
-runs every kernel once so that no ECU cycle does.
+runs every kernel once so that no ECU cycle does. numba checks a cached kernel against
+its own source file only: after editing a helper that kernels inline from another file
+(this one, ``tyre.py``, ``noise.py``, ``model.step_1``), delete the caches
+(``find . -name '*.nb[ic]' -delete``), or the kernels keep the old helper.
 
 Polynomial accuracy (measured against numpy on 200,001 points, float64): arctangent
 7.3e-11 absolute on the whole real line; sine 2.7e-13 and cosine 8.0e-13 absolute on
@@ -201,7 +204,6 @@ def real_of(dtype: np.dtype[Any]) -> Real:
     raise ValueError(f"kernels run in float64 or float32, not {dtype}")
 
 
-@inline
 def horner(coefficients: tuple[float, ...], s: float) -> float:
     r""":math:`\sum_k a_k s^k` by second-order Horner: the even and the odd terms apart.
 
@@ -210,20 +212,44 @@ def horner(coefficients: tuple[float, ...], s: float) -> float:
     Each sum by Horner's rule in :math:`s^2`, from the highest coefficient down. The two
     chains are independent, so the polynomial's latency is about half of plain Horner's
     (the kernels' loops are long dependency chains: the latency, not the number of
-    operations, bounds them). The loops run over a tuple whose length numba knows, so
-    they are unrolled.
+    operations, bounds them). In the kernels this is :func:`_horner_compiled`: the same
+    operations written out for the tuple's length.
     """
-    n = len(coefficients)
     s2 = s * s
+    n = len(coefficients)
+    even = sum(coefficients[k] * s2 ** (k // 2) for k in range(0, n, 2))
+    odd = sum(coefficients[k] * s2 ** (k // 2) for k in range(1, n, 2))
+    return even + s * odd
+
+
+def _horner_source(n: int) -> str:
+    """Straight-line source of :func:`horner` for ``n`` coefficients (constant indices)."""
+    if n == 1:
+        return "def impl(coefficients, s):\n    return coefficients[0]\n"
     top_even = (n - 1) - (n - 1) % 2
     top_odd = (n - 1) - n % 2
-    even = coefficients[top_even]
-    for k in range(top_even - 2, -1, -2):
-        even = even * s2 + coefficients[k]
-    odd = coefficients[top_odd]
-    for k in range(top_odd - 2, 0, -2):
-        odd = odd * s2 + coefficients[k]
-    return even + s * odd
+    c = "coefficients"
+    lines = ["def impl(coefficients, s):", "    s2 = s * s", f"    even = {c}[{top_even}]"]
+    lines += [f"    even = even * s2 + {c}[{k}]" for k in range(top_even - 2, -1, -2)]
+    lines.append(f"    odd = {c}[{top_odd}]")
+    lines += [f"    odd = odd * s2 + {c}[{k}]" for k in range(top_odd - 2, 0, -2)]
+    lines.append("    return even + s * odd")
+    return "\n".join(lines) + "\n"
+
+
+@numba.extending.overload(
+    horner,
+    inline="always",
+    jit_options={"error_model": "numpy", "fastmath": set(FASTMATH_FLAGS)},
+)
+def _horner_compiled(coefficients, s):  # type: ignore[no-untyped-def]
+    # No annotations: numba compares this signature with the implementation's.
+    # Generated per tuple length: constant indices into the tuple compile to plain
+    # values, where a loop over the tuple made numba emit a switch per access that LLVM
+    # then had to fold (seconds of compile time per kernel).
+    namespace: dict[str, Any] = {}
+    exec(_horner_source(len(coefficients)), namespace)
+    return cast(Callable[..., float], namespace["impl"])
 
 
 @inline

@@ -52,7 +52,13 @@ import numpy as np
 from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.core.controller.dcee import dcee_action
 from tval_ecu.core.controller.tuning import TvalTuning
-from tval_ecu.core.controller.tval import TvalDecision, TvalPolicy, TvalState, tval_step
+from tval_ecu.core.controller.tval import (
+    TvalDecision,
+    TvalPolicy,
+    TvalState,
+    capped_force_n,
+    tval_step,
+)
 from tval_ecu.core.estimator.filter import Estimate, EstimatorParams, Measurements, ParticleFilter
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.messages import (
@@ -175,8 +181,9 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
     The kernels (:mod:`tval_ecu.core.jit`) are compiled, or loaded from numba's cache, at
     their first call; that takes 10 ms (cached) to seconds (not), so the application
     calls this before its first cycle. It goes through the same code paths as a cycle
-    (a filter step that resamples, a DCEE choice, the friction at a slip), so every
-    kernel is called with the argument types the cycle uses.
+    (a filter step that resamples and one that moves, a DCEE choice, the friction at a
+    slip), so every kernel is called with the argument types the cycle uses
+    (``tests/test_jit.py`` checks that none is left out).
     """
     model = LongitudinalModel(vehicle)
     params = EstimatorParams(n_particles=64, resample_threshold=1.0)
@@ -185,6 +192,8 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
     omega = speed_m_s / vehicle.radius_m
     meas = Measurements(speed_m_s, (omega, omega, omega, omega))
     pf.initialise(meas)
+    # Two steps: the first resamples, the second runs its deferred move.
+    pf.step(meas, 0.0, 0.0, 0.01, None)
     pf.step(meas, 0.0, 0.0, 0.01, None)
     fz_f, fz_r = model.wheel_loads_n(0.0)
     dcee_action(
@@ -192,6 +201,7 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
         (0.0, 1.0, -1.0), (-100.0, 100.0), 10.0, 0.5, 16, 2, 1,
     )  # fmt: skip
     mu_particles(0.1, *pf.particles[3:7])
+    capped_force_n(pf.weights, pf.particles[5], fz_r, 0.0)
 
 
 def _towards(current: Torques, target: Torques, step_nm: float) -> Torques:

@@ -61,6 +61,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from tval_ecu.core import jit
 from tval_ecu.core.controller.dcee import DceeResult, dcee_action
 from tval_ecu.core.controller.regulation import (
     availability_ok,
@@ -238,7 +239,7 @@ def tval_step(
     force_ref = 0.5 * v.mass_kg * accel_request_m_s2 - f_rr * (fz_front_n + fz_rear_n)
     inertia_nm = v.inertia_kg_m2 * accel_request_m_s2 / r
     rear = dcee.rear_torque_nm
-    peak_force_n = particles[5] * fz_rear_n
+    d_row = particles[5]
     # Spin limit: a rear wheel beyond max_rear_slip (past every road's peak) is brought
     # back at once below the torque its force can balance, instead of at the DCEE's
     # 100 N m per cycle (at low speed a wheel spins up to a slip of 1 within a few
@@ -269,7 +270,7 @@ def tval_step(
         # change: a rear wheel that spins (a belief whose D is still too high) gives
         # less than the belief says, and the front must not brake against the rest.
         balance_n = (rear_nm - f_rr * r * fz_rear_n - inertia_nm) / r
-        f_rear = float(weights @ np.clip(balance_n, -peak_force_n, peak_force_n))
+        f_rear = float(capped_force_n(weights, d_row, fz_rear_n, balance_n))
         if feedback and math.isfinite(present_n):
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
@@ -363,3 +364,26 @@ def _clip(x: float, lo: float, hi: float) -> float:
     if not math.isfinite(x):
         return 0.0
     return min(max(x, lo), hi)
+
+
+@jit.kernel
+def capped_force_n(weights: FloatArray, d: FloatArray, fz_n: float, balance_n: float) -> float:
+    r"""Expected rear force of a torque balance capped by each particle's peak force.
+
+    .. math:: \sum_i W^i \, \mathrm{clip}(F_b, -D^i F_z, D^i F_z)
+
+    (the reactive wheel's rear force; eight partial sums added in a fixed order).
+    """
+    n = weights.shape[0]
+    blocks = n // 8
+    acc = np.zeros(8)
+    for k in range(blocks):
+        for lane in range(8):
+            i = 8 * k + lane
+            cap = d[i] * fz_n
+            acc[lane] += weights[i] * min(max(balance_n, -cap), cap)
+    total = ((acc[0] + acc[1]) + (acc[2] + acc[3])) + ((acc[4] + acc[5]) + (acc[6] + acc[7]))
+    for i in range(8 * blocks, n):
+        cap = d[i] * fz_n
+        total += weights[i] * min(max(balance_n, -cap), cap)
+    return float(total)
