@@ -18,7 +18,7 @@ calls no library function and has no division check, so every kernel is compiled
 
 The compiled code is cached on disk (numba's ``cache=True``, in ``__pycache__`` next
 to the source or under ``NUMBA_CACHE_DIR``), so only the first process after an
-install pays the compilation (about 6 s); :func:`tval_ecu.core.step.warm_up_kernels`
+install pays the compilation (about 16 s); :func:`tval_ecu.core.step.warm_up_kernels`
 runs every kernel once so that no ECU cycle does. numba checks a cached kernel against
 its own source file only: after editing a helper that kernels inline from another file
 (this one, ``tyre.py``, ``noise.py``, ``model.step_1``), delete the caches
