@@ -18,10 +18,11 @@ from tval_ecu.core.estimator.filter import (
 )
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.estimator.smc import (
-    effective_sample_size,
+    LOG_WEIGHT_FLOOR,
+    add_log_likelihood,
     kernel_bandwidth,
-    normalized_weights,
     regularization_factor,
+    shift_and_normalise,
     systematic_resample,
     weighted_mean_cov,
 )
@@ -50,18 +51,33 @@ def test_systematic_resampling_copies_each_particle_within_one_of_n_w(seed):
     assert np.all(np.abs(counts - n * w) < 1.0 + 1e-9)
 
 
+def _weights_of(log_weights):
+    """The filter's two weight kernels on a copy: (weights, ESS, maximum)."""
+    shifted = np.array(log_weights, dtype=np.float64)
+    top = add_log_likelihood(shifted, np.zeros_like(shifted))
+    if not math.isfinite(top):
+        return None, None, top
+    weights = np.empty_like(shifted)
+    return weights, shift_and_normalise(shifted, top, weights), top
+
+
 def test_effective_sample_size_and_max_shifted_weights():
-    assert effective_sample_size(np.full(100, 0.01)) == pytest.approx(100.0)
-    one_hot = np.zeros(50)
-    one_hot[7] = 1.0
-    assert effective_sample_size(one_hot) == pytest.approx(1.0)
-    w = np.array([0.5, 0.25, 0.25])
-    assert effective_sample_size(w) == pytest.approx(1.0 / (0.25 + 0.0625 + 0.0625))
+    assert _weights_of(np.zeros(100))[1] == pytest.approx(100.0)
+    one_hot = np.full(50, -np.inf)
+    one_hot[7] = 0.0
+    weights, ess, _ = _weights_of(one_hot)
+    assert ess == pytest.approx(1.0) and weights[7] == 1.0
+    _, ess, _ = _weights_of(np.log([0.5, 0.25, 0.25]))
+    assert ess == pytest.approx(1.0 / (0.25 + 0.0625 + 0.0625))
     # Log-weights far below exp's range still normalise (max shift), and in order.
-    w = normalized_weights(np.array([-1e6, -1e6 - 1.0, -np.inf]))
-    assert w == pytest.approx([1 / (1 + math.exp(-1)), math.exp(-1) / (1 + math.exp(-1)), 0.0])
-    with pytest.raises(ValueError, match="finite"):
-        normalized_weights(np.full(3, -np.inf))
+    weights, _, top = _weights_of(np.array([-1e6, -1e6 - 1.0, -np.inf]))
+    assert top == -1e6
+    assert weights == pytest.approx([1 / (1 + math.exp(-1)), math.exp(-1) / (1 + math.exp(-1)), 0])
+    # At or below the floor, exactly 0; every particle impossible: no finite maximum.
+    weights, _, _ = _weights_of(np.array([0.0, LOG_WEIGHT_FLOOR, LOG_WEIGHT_FLOOR + 1.0]))
+    assert weights[1] == 0.0 and weights[2] > 0.0
+    assert _weights_of(np.full(3, -np.inf))[2] == -np.inf
+    assert _weights_of(np.array([np.nan, -np.inf]))[2] == -np.inf
 
 
 def test_regularization_keeps_the_mean_and_inflates_the_covariance_by_the_kernel():
@@ -84,6 +100,17 @@ def test_regularization_keeps_the_mean_and_inflates_the_covariance_by_the_kernel
     x[3] = 2.5
     _, cov = weighted_mean_cov(x, w)
     regularization_factor(cov, np.full(dims, 1e-3), h)
+    # The compiled factor is numpy's; a matrix that does not factorise (not finite)
+    # gives the floor alone.
+    np.testing.assert_allclose(
+        regularization_factor(cov, np.full(dims, 1e-3), h),
+        h * np.linalg.cholesky(cov + 1e-6 * np.eye(dims)),
+        rtol=1e-10,
+        atol=1e-14,
+    )
+    floor = np.arange(1.0, dims + 1.0)
+    broken = regularization_factor(np.full((dims, dims), np.nan), floor, h)
+    np.testing.assert_array_equal(broken, h * np.diag(floor))
 
 
 def test_the_move_leaves_its_target_invariant():

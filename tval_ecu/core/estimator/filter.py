@@ -485,7 +485,7 @@ def log_likelihood(
 def _log_likelihood_kernel(
     x: FloatArray, k: FloatArray, y: FloatArray, low: FloatArray, high: FloatArray, out: FloatArray
 ) -> None:
-    # One vectorised pass per row; rows are added in order, as in _resample_move_kernel.
+    # One vectorised pass per row; rows are added in order, as in _move_kernel.
     n = x.shape[1]
     for i in range(n):
         out[i] = 0.0

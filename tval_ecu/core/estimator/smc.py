@@ -2,8 +2,8 @@ r"""Sequential Monte Carlo building blocks: weights, ESS, resampling, regulariza
 
 All functions are pure (an explicit ``numpy.random.Generator`` where they draw) and work
 on particles stored as an (n, N) array: one row per dimension, one column per particle.
-The filter's resample-move, which fuses resampling, the kernel's jitter and the
-Metropolis-Hastings step into one compiled pass, is in :mod:`.filter`.
+The filter's move (the kernel's jitter and the Metropolis-Hastings step in one compiled
+pass, run on the resampled cloud at the next step) is in :mod:`.filter`.
 """
 
 from __future__ import annotations
@@ -19,32 +19,9 @@ FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
 
-#: Shifted log-weights at or below this give a weight of exactly 0 (module docstring).
+#: Shifted log-weights at or below this give a weight of exactly 0
+#: (:func:`shift_and_normalise`).
 LOG_WEIGHT_FLOOR = -700.0
-
-
-def normalized_weights(log_weights: FloatArray) -> FloatArray:
-    r"""Normalised weights from log-weights, with a max shift against underflow.
-
-    .. math:: W^i = \frac{\exp(\ell^i - \max_j \ell^j)}{\sum_k \exp(\ell^k - \max_j \ell^j)}
-
-    A shifted log-weight at or below :data:`LOG_WEIGHT_FLOOR` gives exactly 0 (its
-    weight relative to the best particle is below 1e-304): ``exp`` of such an argument
-    would be a subnormal number, which costs ten times a normal one to produce. The
-    exponential is :func:`~tval_ecu.core.jit.exp_normal`, compiled with the rest.
-
-    Raises
-    ------
-    ValueError
-        No finite log-weight (every particle impossible).
-    """
-    shifted = log_weights.astype(np.float64, copy=True)
-    top = float(np.max(shifted))
-    if not math.isfinite(top):
-        raise ValueError("no particle has a finite log-weight")
-    out = np.empty_like(shifted)
-    shift_and_normalise(shifted, top, out)
-    return out
 
 
 def add_log_likelihood(log_weights: FloatArray, log_likelihood: FloatArray) -> float:
@@ -89,9 +66,17 @@ def _finite_max(m: float, x: float) -> float:
 def shift_and_normalise(log_weights: FloatArray, top: float, weights: FloatArray) -> float:
     r"""Shift the log-weights by their maximum in place and write the normalised weights.
 
-    :math:`\ell^i \gets \ell^i - \max_j \ell^j` and :math:`W^i` as in
-    :func:`normalized_weights`, into ``weights``. Returns the effective sample size
-    :math:`1 / \sum_i (W^i)^2` (:func:`effective_sample_size`).
+    .. math::
+
+        \ell^i \gets \ell^i - \max_j \ell^j, \qquad
+        W^i = \frac{\exp \ell^i}{\sum_k \exp \ell^k}, \qquad
+        N_{eff} = 1 / \sum_i (W^i)^2
+
+    with ``top`` the maximum (:func:`add_log_likelihood`; it must be finite). A shifted
+    log-weight at or below :data:`LOG_WEIGHT_FLOOR` gives exactly 0 (its weight relative
+    to the best particle is below 1e-304): ``exp`` of such an argument would be a
+    subnormal number, which costs ten times a normal one to produce. The exponential is
+    :func:`~tval_ecu.core.jit.exp_normal`. Writes ``weights``; returns :math:`N_{eff}`.
     """
     return float(_shift_and_normalise(log_weights, top, weights))
 
@@ -154,11 +139,6 @@ def _dot(a: FloatArray, b: FloatArray) -> float:
     for i in range(8 * blocks, n):
         total += a[i] * b[i]
     return total
-
-
-def effective_sample_size(weights: FloatArray) -> float:
-    r"""Effective sample size of normalised weights, :math:`N_{eff} = 1 / \sum_i (W^i)^2`."""
-    return float(1.0 / np.dot(weights, weights))
 
 
 def systematic_resample(weights: FloatArray, rng: np.random.Generator) -> IntArray:
