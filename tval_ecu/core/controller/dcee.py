@@ -31,11 +31,15 @@ near the peak of some of them) predicts a smaller variance; one in the linear re
 every particle predicts none.
 
 The candidates' rollouts run in float32 (the estimator's own belief stays in float64):
-they are only compared with each other and with the belief's peak force, never kept,
-and the model step costs half as much (0.09 vs 0.18 ms for 7,000 particles here).
-Over seven steps the predicted rear slip differs from a float64 rollout by 2.6e-7
-(p99) and the friction by under 5e-6; ``tests/test_controller.py`` checks that the
-choice and the predicted variance are those of float64 rollouts.
+they are only compared with each other and with the belief's peak force, never kept.
+They run in one compiled kernel (:func:`_rollouts_kernel`, with the estimator's own
+per-particle step :func:`~tval_ecu.core.estimator.model.step_1` and float32's shorter
+polynomials, :data:`~tval_ecu.core.jit.F32`); a float32 model step costs half as much
+per particle as a float64 one here (52-55 us for 7,000 particles, 157-165 us for 10,000
+in float64). Over seven steps on diffuse beliefs at 2, 12 and 30 m/s the predicted rear
+slip differs from a float64 rollout by 1.5e-7 to 5.8e-7 (p99; 8.9e-6 at most, at 2 m/s)
+and the friction by under 5e-6; ``tests/test_controller.py`` checks that the choice and
+the predicted variance are those of float64 rollouts.
 
 Two choices the paper leaves open, measured in ``docs/controller.md``:
 
