@@ -34,6 +34,7 @@ refined by 30 Lawson reweightings towards the minimax fit. The float32 constants
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from collections.abc import Callable
@@ -212,14 +213,18 @@ def horner(coefficients: tuple[float, ...], s: float) -> float:
     Each sum by Horner's rule in :math:`s^2`, from the highest coefficient down. The two
     chains are independent, so the polynomial's latency is about half of plain Horner's
     (the kernels' loops are long dependency chains: the latency, not the number of
-    operations, bounds them). In the kernels this is :func:`_horner_compiled`: the same
-    operations written out for the tuple's length.
+    operations, bounds them). The code is generated for the tuple's length
+    (:func:`_horner_source`): compiled into the kernels (:func:`_horner_compiled`), and
+    run as it is when called from Python.
     """
-    s2 = s * s
-    n = len(coefficients)
-    even = sum(coefficients[k] * s2 ** (k // 2) for k in range(0, n, 2))
-    odd = sum(coefficients[k] * s2 ** (k // 2) for k in range(1, n, 2))
-    return even + s * odd
+    return _horner_python(len(coefficients))(coefficients, s)
+
+
+@functools.cache
+def _horner_python(n: int) -> Callable[[tuple[float, ...], float], float]:
+    namespace: dict[str, Any] = {}
+    exec(_horner_source(n), namespace)
+    return cast(Callable[[tuple[float, ...], float], float], namespace["impl"])
 
 
 def _horner_source(n: int) -> str:
@@ -247,9 +252,7 @@ def _horner_compiled(coefficients, s):  # type: ignore[no-untyped-def]
     # Generated per tuple length: constant indices into the tuple compile to plain
     # values, where a loop over the tuple made numba emit a switch per access that LLVM
     # then had to fold (seconds of compile time per kernel).
-    namespace: dict[str, Any] = {}
-    exec(_horner_source(len(coefficients)), namespace)
-    return cast(Callable[..., float], namespace["impl"])
+    return _horner_python(len(coefficients))
 
 
 @inline

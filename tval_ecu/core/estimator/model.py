@@ -143,12 +143,12 @@ class LongitudinalModel:
         """Advance the states of ``particles`` (7, N) in place by one step of ``dt_s``.
 
         Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read);
-        ``particles`` must be C-contiguous, float64 (the estimator) or float32 (the DCEE's
-        rollouts, :mod:`tval_ecu.core.controller.dcee`); the step is computed in that
-        type. Returns the friction each particle used over the step and its body
-        acceleration, in ``out`` where given (preallocated (N,) buffers of the same
-        type), else in new arrays. (The DCEE's candidates, one rear torque each, are
-        rolled out by their own kernel, :mod:`tval_ecu.core.controller.dcee`.)
+        ``particles`` must be C-contiguous, float64 (the estimator) or float32; the step is
+        computed in that type (:func:`step_1`). Returns the friction each particle used
+        over the step and its body acceleration, in ``out`` where given (preallocated
+        (N,) buffers of the same type), else in new arrays. (The DCEE's candidates, one
+        rear torque each, are rolled out in float32 by their own kernel over the same
+        :func:`step_1`, :mod:`tval_ecu.core.controller.dcee`.)
         """
         if not particles.flags.c_contiguous or particles.shape[0] != 7:
             raise ValueError("particles must be a C-contiguous (7, N) array")
