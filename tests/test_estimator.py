@@ -19,6 +19,7 @@ from tval_ecu.core.estimator.filter import (
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.estimator.smc import (
     LOG_WEIGHT_FLOOR,
+    _systematic_indices,
     add_log_likelihood,
     kernel_bandwidth,
     regularization_factor,
@@ -49,6 +50,29 @@ def test_systematic_resampling_copies_each_particle_within_one_of_n_w(seed):
     counts = np.bincount(idx, minlength=n)
     assert counts.sum() == n
     assert np.all(np.abs(counts - n * w) < 1.0 + 1e-9)
+
+
+@pytest.mark.parametrize("case", ["spread", "sparse", "few", "one", "uniform"])
+def test_systematic_indices_are_the_first_cumulative_weight_above_each_point(case):
+    # The kernel's counting (no merge) against the definition: index i is the first j
+    # with C_j > (u0 + i) / n (numpy's cumsum and searchsorted), the last particle past
+    # the end of the sum.
+    rng = np.random.default_rng(7)
+    n = 4001
+    w = {
+        "spread": rng.exponential(size=n) ** 3,
+        "sparse": rng.exponential(size=n) * (rng.random(n) < 0.1),
+        "few": np.bincount(rng.integers(0, n, 5), minlength=n).astype(float),
+        "one": np.eye(1, n, n // 2).ravel(),
+        "uniform": np.ones(n),
+    }[case]
+    w /= w.sum()
+    for u0 in (0.0, 0.5, 1.0 - 2.0**-53, *rng.random(20)):
+        points = (u0 + np.arange(n)) * (1.0 / n)
+        expected = np.minimum(np.searchsorted(np.cumsum(w), points, side="right"), n - 1)
+        out = np.empty(n, dtype=np.intp)
+        _systematic_indices(w, u0, out)
+        np.testing.assert_array_equal(out, expected)
 
 
 def _weights_of(log_weights):
