@@ -23,7 +23,7 @@ from can import Message
 from sim_bench.driver import DriverGains
 from sim_bench.faults import FaultInjector
 from tval_ecu.can import frames
-from tval_ecu.can.bus import feed
+from tval_ecu.can.bus import data_frame, feed
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MonitorParams, ReceiveMonitor
 from tval_ecu.core.allocation import driver_wheel_torques
@@ -89,12 +89,7 @@ class TxNode:
             data = inj.payload(self.codec, data, t_ns)
         self.counter = (self.counter + 1) % 16
         self.sent += 1
-        return Message(
-            timestamp=t_ns / NS_PER_S,
-            arbitration_id=self.codec.spec.frame_id,
-            is_extended_id=False,
-            data=data,
-        )
+        return data_frame(self.codec.spec.frame_id, data, t_ns)
 
 
 class SensorNodes:

@@ -71,6 +71,40 @@ def open_bus(
         ) from exc
 
 
+class _DataFrame(can.Message):
+    """A ``can.Message`` whose deep copy is a plain ``can.Message`` built directly.
+
+    python-can's virtual bus deep-copies every frame once per receiver; the generic
+    ``Message.__deepcopy__`` copies the payload through the ``copy`` protocol (4.5 us a
+    frame on the ECU's machine against 1.5 us here). The copy has the same fields.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict[int, Any] | None) -> can.Message:
+        return can.Message(
+            timestamp=self.timestamp,
+            arbitration_id=self.arbitration_id,
+            is_extended_id=self.is_extended_id,
+            is_remote_frame=self.is_remote_frame,
+            is_error_frame=self.is_error_frame,
+            channel=self.channel,
+            dlc=self.dlc,
+            data=bytearray(self.data),
+            is_fd=self.is_fd,
+            is_rx=self.is_rx,
+            bitrate_switch=self.bitrate_switch,
+            error_state_indicator=self.error_state_indicator,
+        )
+
+
+def data_frame(frame_id: int, data: bytes, t_ns: int) -> can.Message:
+    """A classic CAN data frame with an 11-bit ID, stamped with ``t_ns`` (in seconds)."""
+    return _DataFrame(
+        timestamp=t_ns / 1e9, arbitration_id=frame_id, is_extended_id=False, data=data
+    )
+
+
 def drain(bus: can.BusABC, max_frames: int) -> tuple[list[can.Message], bool]:
     """Frames received so far, without blocking; and whether ``max_frames`` cut it short."""
     frames: list[can.Message] = []

@@ -532,6 +532,8 @@ def ecu_step(
     torques, new_state = arbitrate(
         inputs.t_ns, _blended(target, decision), sensors_ok, state, params
     )
+    t = inputs.t_ns
+    until = t + EVENT_FLAG_NS  # an estimator event's flag shows this long
     new_state = replace(
         new_state,
         mode=_tval_mode(new_state.mode, decision, params.policy),
@@ -539,18 +541,16 @@ def ecu_step(
         overrun_run=overrun_run,
         clean_run=clean_run,
         degraded=degraded,
+        reinit_flag_until_ns=(
+            until if est is not None and est.reinitialised else state.reinit_flag_until_ns
+        ),
+        rejected_flag_until_ns=(
+            until if est is not None and est.rejected_measurements else state.rejected_flag_until_ns
+        ),
+        retro_flag_until_ns=(
+            until if est is not None and est.retro_reset else state.retro_flag_until_ns
+        ),
     )
-    t = inputs.t_ns
-    if est is not None:
-        until = t + EVENT_FLAG_NS
-        new_state = replace(
-            new_state,
-            reinit_flag_until_ns=until if est.reinitialised else state.reinit_flag_until_ns,
-            rejected_flag_until_ns=(
-                until if est.rejected_measurements else state.rejected_flag_until_ns
-            ),
-            retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
-        )
     estimate, safety, learning = _published(est, decision, sensors_ok)
     active = decision is not None and decision.weight > 0.0
     status = TvalStatus(

@@ -30,7 +30,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.can import frames
-from tval_ecu.can.bus import drain, feed
+from tval_ecu.can.bus import data_frame, drain, feed
 from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
 from tval_ecu.config import EcuConfig
@@ -270,7 +270,6 @@ class EcuApp:
     def _encode_due(self, outputs: EcuOutputs, t_ns: int) -> list[can.Message]:
         """Frames of the messages due this cycle, counter and CRC applied by the codec."""
         c = self.counters
-        stamp = t_ns / 1e9
         out_frames: list[can.Message] = []
         for tx in self._tx:
             if c.cycles % tx.every:
@@ -285,12 +284,5 @@ class EcuApp:
                 c.encode_errors += 1
                 continue
             self._tx_counter[name] = (self._tx_counter[name] + 1) % 16
-            out_frames.append(
-                can.Message(
-                    timestamp=stamp,
-                    arbitration_id=tx.codec.spec.frame_id,
-                    is_extended_id=False,
-                    data=data,
-                )
-            )
+            out_frames.append(data_frame(tx.codec.spec.frame_id, data, t_ns))
         return out_frames
