@@ -1,6 +1,12 @@
 """The ECU cycle around the step: what it sends and when, and how it survives faults."""
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import can
+from threadpoolctl import threadpool_info
 
 from tests.helpers import DB, P, received, run_cycles, send_inputs
 from tval_ecu.config import default_config, with_particles
@@ -8,6 +14,7 @@ from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import SimulatedClock
+from tval_ecu.runtime.threads import single_threaded_blas
 
 
 def test_messages_go_out_at_their_dbc_cycle_times(buses):
@@ -66,3 +73,52 @@ def test_a_flood_is_taken_in_bounded_slices(buses):
     app.cycle(3 * P)
     assert app.counters.frames_received == 200
     assert app.monitor.unknown_frames == 200
+
+
+_BLAS_SCRIPT = """
+import hashlib
+import can
+from tests.helpers import DB, P, received, send_inputs
+from tval_ecu.config import default_config, with_particles
+from tval_ecu.runtime.app import EcuApp
+from tval_ecu.runtime.clock import SimulatedClock
+ecu = can.Bus(interface="virtual", channel="blas", preserve_timestamps=True)
+bench = can.Bus(interface="virtual", channel="blas", preserve_timestamps=True)
+app = EcuApp(DB, with_particles(default_config(), 20_000), ecu, SimulatedClock())
+counters = {}
+h = hashlib.sha256()
+for k in range(60):
+    send_inputs(bench, k, counters)
+    app.cycle(k * P)
+    for m in received(bench):
+        h.update(bytes(m.data))
+h.update(app.state.filter.particles.tobytes())
+h.update(app.state.filter.weights.tobytes())
+ecu.shutdown()
+bench.shutdown()
+print(app.state.filter.counters.steps, h.hexdigest())
+"""
+
+
+def test_outputs_do_not_depend_on_the_number_of_blas_threads():
+    """The ECU runs numpy's BLAS on one thread (runtime.threads): at 20,000 particles the
+    filter's weighted means are dot products that OpenBLAS would split over its threads,
+    and their sums (so the frames and the belief) would depend on the machine's cores."""
+    results = []
+    root = Path(__file__).resolve().parents[1]
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "PYTHONPATH": str(root)}
+        done = subprocess.run(
+            [sys.executable, "-c", _BLAS_SCRIPT],
+            env=env,
+            cwd=root,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        )
+        results.append(done.stdout.split())
+    assert int(results[0][0]) > 30  # the filter ran
+    assert results[0] == results[1]
+    assert single_threaded_blas()
+    assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")

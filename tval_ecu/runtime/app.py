@@ -38,6 +38,7 @@ from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealt
 from tval_ecu.core.step import EcuState, ecu_step, warm_up_kernels
 from tval_ecu.runtime.clock import Clock
 from tval_ecu.runtime.memory import keep_heap
+from tval_ecu.runtime.threads import single_threaded_blas
 
 #: DBC node name of the ECU.
 ECU_NODE = "TVAL_ECU"
@@ -145,6 +146,7 @@ class EcuApp:
 
     def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
         keep_heap()  # once per process: no page faults on the cycle's temporaries
+        single_threaded_blas()  # once per process: the same sums on any number of cores
         warm_up_kernels(config.step.vehicle)  # no cycle compiles or loads a kernel
         self.db = db
         self.config = config

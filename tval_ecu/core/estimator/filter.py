@@ -89,6 +89,8 @@ _BOX = np.array(list(PRIOR_BOX.values()))  # (7, 2): low, high per dimension
 _FINITE_LOW, _FINITE_HIGH = np.full(N_STATES, -np.inf), np.full(N_STATES, np.inf)
 _MOVE_LOW = np.concatenate([_FINITE_LOW, _BOX[PARAM_ROWS, 0]])
 _MOVE_HIGH = np.concatenate([_FINITE_HIGH, _BOX[PARAM_ROWS, 1]])
+#: Row and column indices of the (7, 7) kernel factor's lower triangle, row by row.
+_TRIL = np.tril_indices(N_DIMS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -547,7 +549,7 @@ def move(
 
     _move_kernel(
         particles, log_target, values(target[0]), values(target[1]), values(low),
-        values(high), values(chol[np.tril_indices(N_DIMS)]), values(mean), values(shrink),
+        values(high), values(chol[_TRIL]), values(mean), values(shrink),
         normals, exponentials, accepted,
     )  # fmt: skip
 
