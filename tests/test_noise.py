@@ -104,3 +104,18 @@ def test_fill_takes_only_contiguous_float32():
         noise.standard_normal(np.random.default_rng(0), np.empty((3, 4), np.float32)[:, ::2])
     with pytest.raises(ValueError, match="C-contiguous float32"):
         noise.standard_exponential(np.random.default_rng(0), np.empty(4))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "bit_generator",
+    [np.random.SFC64, np.random.PCG64, np.random.PCG64DXSM, np.random.Philox, np.random.MT19937],
+)
+def test_a_key_is_the_generators_next_full_range_integer(bit_generator):
+    """draw_key takes the raw output where that is what integers() would return: the same
+    keys, and the generator left in the same state, as integers(0, 2**64)."""
+    a = np.random.Generator(bit_generator(11))
+    b = np.random.Generator(bit_generator(11))
+    keys = [noise.draw_key(a) for _ in range(1000)]
+    assert keys == [np.uint64(b.integers(0, 2**64, dtype=np.uint64)) for _ in range(1000)]
+    assert all(type(k) is np.uint64 for k in keys)
+    assert a.random() == b.random()
