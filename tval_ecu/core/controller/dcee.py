@@ -101,19 +101,52 @@ class DceeResult:
 
 
 def subsample(
-    particles: FloatArray, weights: FloatArray, size: int
-) -> tuple[FloatArray, FloatArray]:
-    """Every ``N // size``-th particle with its weight, renormalised (uniform if all zero)."""
+    particles: FloatArray,
+    weights: FloatArray,
+    size: int,
+    dtype: type[np.floating[Any]] = np.float64,
+) -> tuple[npt.NDArray[np.floating[Any]], FloatArray, FloatArray]:
+    """Every ``N // size``-th particle: its columns, its D and its weight, renormalised.
+
+    Returns the (7, M) columns in ``dtype`` (C-contiguous), their D row in float64 and
+    their weights (uniform if they are all zero or not finite).
+    """
     n = particles.shape[1]
-    stride = max(1, n // size)
-    sub = particles[:, ::stride]
-    w = weights[::stride].astype(np.float64)
+    stride = _stride(n, size)
+    m = len(range(0, n, stride))
+    sub = np.empty((particles.shape[0], m), dtype=dtype)
+    d, w = np.empty(m), np.empty(m)
+    _strided_columns(particles, weights, stride, sub, d, w)
     total = float(w.sum())
     if total > 0.0 and np.isfinite(total):
         w /= total
     else:
-        w = np.full(sub.shape[1], 1.0 / sub.shape[1])
-    return sub, w
+        w = np.full(m, 1.0 / m)
+    return sub, d, w
+
+
+def _stride(n: int, size: int) -> int:
+    """The subsample's stride: every ``n // size``-th of ``n`` particles (at least 1)."""
+    return max(1, n // size)
+
+
+@jit.kernel
+def _strided_columns(
+    particles: FloatArray,
+    weights: FloatArray,
+    stride: int,
+    sub: npt.NDArray[np.floating[Any]],
+    d: FloatArray,
+    w: FloatArray,
+) -> None:
+    # Column i of the subsample is particle i * stride (cast to sub's type, rounded to
+    # nearest as numpy's astype does), with its D (row 5) and its weight.
+    for i in range(w.shape[0]):
+        j = i * stride
+        for r in range(particles.shape[0]):
+            sub[r, i] = particles[r, j]
+        d[i] = particles[_D_ROW, j]
+        w[i] = weights[j]
 
 
 def dcee_action(
@@ -171,23 +204,23 @@ def dcee_action(
     rollout_dtype
         Floating-point type of the candidates' rollouts (module docstring).
     """
-    sub, w = subsample(particles, weights, n_sub)
+    # The rollouts in float32 (module docstring): the candidates are compared, not kept.
+    real = np.dtype(rollout_dtype).type
+    sub, d, w = subsample(particles, weights, n_sub, real)
     m = sub.shape[1]
     lo, hi = torque_limits_nm
     step_lo, step_hi = rear_prev_nm - max_step_nm, rear_prev_nm + max_step_nm
     low, high = max(lo, step_lo), min(hi, step_hi)
     cands = np.array([min(max(rear_prev_nm + inc, low), high) for inc in increments_nm])
     k = cands.size
-    # The rollouts in float32 (module docstring): the candidates are compared, not kept.
     # The first cycle in fine sub-steps, the rest of the horizon in a few long, linearly
     # implicit steps (stable, and exact at the wheel's equilibrium).
-    real = np.dtype(rollout_dtype).type
     rest = horizon_s - period_s
     long_steps = horizon_steps if rest > 0.0 and horizon_steps > 0 else 0
     states = np.empty((3, k * m), dtype=real)
     force, err = np.empty(k * m, dtype=real), np.empty(k * m, dtype=real)
     _rollouts_kernel(
-        np.ascontiguousarray(sub, dtype=real),
+        sub,
         cands.astype(real),
         real(front_nm),
         real(fz_front_n),
@@ -207,7 +240,7 @@ def dcee_action(
     summary = np.empty(4)
     best = int(
         _choose_kernel(
-            states, force, err, w, np.ascontiguousarray(sub[_D_ROW]), float(fz_rear_n),
+            states, force, err, w, d, float(fz_rear_n),
             0.5 * wheel_variance_rad2_s2, costs, summary,
         )
     )  # fmt: skip
@@ -217,7 +250,11 @@ def dcee_action(
         increment_nm=float(cands[best] - rear_prev_nm),
         costs_n=costs,
         rear_force_n=float(rear_force),
-        speed_m_s=float(speed) if math.isfinite(speed) else float(w @ sub[0]),
+        speed_m_s=(
+            float(speed)
+            if math.isfinite(speed)
+            else float(w @ particles[0, :: _stride(particles.shape[1], n_sub)])
+        ),
         s2_now_n2=float(s2_now),
         s2_pred_n2=float(s2_pred),
     )
@@ -309,7 +346,7 @@ def _weighted_var(values: FloatArray, weights: FloatArray, scale: float) -> floa
 
 @jit.kernel
 def _rollouts_kernel(
-    sub: FloatArray,
+    sub: npt.NDArray[np.floating[Any]],
     rear_nm: FloatArray,
     front_nm: float,
     fz_f: float,
