@@ -48,6 +48,7 @@ from typing import Any, Final
 import can
 import numpy as np
 
+from tval_ecu.can.bus import data_frame
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
 from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e, read_counter
 
@@ -373,14 +374,7 @@ class FaultInjector:
             if f.kind == "foreign_flood" and f.active(t_ns):
                 fid = f.params["frame_id"]
                 for _ in range(f.params["frames_per_tick"]):
-                    out.append(
-                        can.Message(
-                            timestamp=t_ns / NS_PER_S,
-                            arbitration_id=fid,
-                            is_extended_id=False,
-                            data=bytes(8),
-                        )
-                    )
+                    out.append(data_frame(fid, bytes(8), t_ns))
                 self.affected[i] += f.params["frames_per_tick"]
         return out
 

@@ -36,7 +36,7 @@ from typing import Any
 import can
 
 from sim_bench.buslog import FrameLog
-from tval_ecu.can.bus import drain, open_bus
+from tval_ecu.can.bus import data_frame, drain, open_bus
 from tval_ecu.can.dbc import CanDatabase, FrameError
 from tval_ecu.config import EcuConfig, EcuConfigError, config_from_dict, config_to_dict
 from tval_ecu.runtime.app import ECU_NODE, EcuApp
@@ -430,14 +430,7 @@ def replay_realtime(
                 time.sleep(min((due - now) / 1e9, 0.001))
             if clock.now_ns() > due + 1_000_000:
                 late += 1
-            bus.send(
-                can.Message(
-                    arbitration_id=m.arbitration_id,
-                    is_extended_id=False,
-                    data=bytes(m.data),
-                    timestamp=clock.now_ns() / NS_PER_S,
-                )
-            )
+            bus.send(data_frame(m.arbitration_id, bytes(m.data), clock.now_ns()))
         end = clock.now_ns() + round(settle_s * NS_PER_S)
         while clock.now_ns() < end:
             got, _ = drain(bus, 10_000)

@@ -71,6 +71,7 @@ import numpy.typing as npt
 
 from tval_ecu.core import jit
 from tval_ecu.core.estimator.model import LongitudinalModel, StepConstants, step_1
+from tval_ecu.core.estimator.smc import LOG_WEIGHT_FLOOR
 from tval_ecu.core.tyre import mu_and_slope_1
 
 FloatArray = npt.NDArray[np.float64]
@@ -310,7 +311,7 @@ def _choose_kernel(
         total = 0.0
         for i in range(m):
             shifted = ll[i] - top
-            w_pred[i] = w[i] * jit.exp_normal(shifted) if shifted > -700.0 else 0.0
+            w_pred[i] = w[i] * jit.exp_normal(shifted) if shifted > LOG_WEIGHT_FLOOR else 0.0
             total += w_pred[i]
         s2_pred = _weighted_var(d, w_pred, 1.0 / total) * fz_r * fz_r
     else:
