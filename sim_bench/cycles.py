@@ -107,6 +107,23 @@ class DriveCycle:
             raise CycleError(f"speed offset {offset_m_s} m/s makes the {self.name} speed negative")
         return DriveCycle(self.name, self.t_s, speeds)
 
+    def from_time(self, start_s: float) -> DriveCycle:
+        """The cycle from ``start_s`` on, with its time starting again at 0.
+
+        The first breakpoint is the speed at ``start_s`` (interpolated), the later ones
+        are the cycle's own, shifted by ``-start_s``.
+        """
+        if not (math.isfinite(start_s) and 0.0 <= start_s < self.duration_s):
+            raise CycleError(
+                f"start_s = {start_s!r} must lie in [0, {self.duration_s}) (the {self.name} length)"
+            )
+        if start_s == 0.0:
+            return self
+        later = [(t, v) for t, v in zip(self.t_s, self.speed_m_s, strict=True) if t > start_s]
+        times = (0.0, *(t - start_s for t, _ in later))
+        speeds = (self.speed_at(start_s), *(v for _, v in later))
+        return DriveCycle(self.name, times, speeds)
+
     def distance_m(self) -> float:
         """Distance covered (m), exact for the piecewise-linear trace."""
         return sum(

@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from sim_bench.bus_link import BusOptions
+from sim_bench.cycles import DriveCycle
 from sim_bench.faults import FaultSpec, parse_fault
 from sim_bench.runner import RunResult, run_on_bus
 from sim_bench.scenario import Scenario, load_scenario
@@ -48,12 +49,14 @@ from tval_ecu.core.messages import Mode
 
 NS_PER_S = 1_000_000_000
 
-#: Base scenario, run length, and the two injection windows (s): the first while the
-#: start-up learning cycle has w1 = 1 (1.43-1.95 s at 1,000 particles), the second once
-#: it has ended (w1 = 0 from 2.94 s).
+#: Base scenario (its roads, seed and vehicle), held at its starting speed (6.2 m/s, above
+#: TVAL's minimum) so that the driver's demand stays the same through every fault and
+#: the hand-back times are comparable; run length, and the two injection windows (s):
+#: the first while the start-up learning cycle has w1 = 1 (1.30-1.79 s at 1,000
+#: particles), the second once it has ended.
 BASE_SCENARIO: Final = "short-mixed"
 DURATION_S: Final = 9.5
-WINDOWS_S: Final = ((1.8, 2.8), (6.0, 7.0))
+WINDOWS_S: Final = ((1.7, 2.7), (6.0, 7.0))
 PHASES: Final = ("learning", "driver_only")
 
 #: Each kind as the matrix injects it: its [[fault]] keys besides kind and timing.
@@ -118,13 +121,20 @@ FloatArray = npt.NDArray[np.float64]
 
 
 def case_scenario(kind: str, base: Scenario | None = None) -> Scenario:
-    """The base scenario, cut to :data:`DURATION_S`, with ``kind`` injected in both windows."""
+    """The base scenario held at its starting speed, with ``kind`` injected in both windows.
+
+    The run lasts :data:`DURATION_S`; the roads, seed and vehicle are the base's.
+    """
     base = base if base is not None else load_scenario(BASE_SCENARIO)
+    speed = base.cycle.speed_at(0.0)
+    steady = DriveCycle(
+        f"{base.cycle.name} held at {speed:.2f} m/s", (0.0, DURATION_S), (speed, speed)
+    )
     faults: list[FaultSpec] = []
     for i, (a, b) in enumerate(WINDOWS_S):
         entry = {"kind": kind, "start_s": a, "duration_s": b - a, **CASES[kind]}
         faults.append(parse_fault(entry, f"matrix[{kind}][{i}]"))
-    return dataclasses.replace(base, duration_s=DURATION_S, faults=tuple(faults))
+    return dataclasses.replace(base, cycle=steady, duration_s=DURATION_S, faults=tuple(faults))
 
 
 def _first(mask: npt.NDArray[np.bool_], start: int) -> int | None:

@@ -10,6 +10,7 @@
     [cycle]
     name = "EUDC"             # or file = "my_cycle.csv" (relative to the scenario file)
     speed_offset_m_s = 2.0    # optional, default 0
+    start_s = 25.0            # optional, default 0: start this far into the cycle
     [sensors]                 # optional
     gnss_rate_hz = 10.0
     [driver]                  # optional
@@ -73,7 +74,7 @@ _TOP_KEYS: Final = (
     "surface",
     "fault",
 )
-_CYCLE_KEYS: Final = ("name", "file", "speed_offset_m_s")
+_CYCLE_KEYS: Final = ("name", "file", "speed_offset_m_s", "start_s")
 _SURFACE_KEYS: Final = (
     "t_s",
     "name",
@@ -162,7 +163,8 @@ def _parse_cycle(data: Mapping[str, Any], base: Path, src: str) -> DriveCycle:
                 raise ScenarioError(f"{src}: cycle.file must be a path string")
             cycle = load_cycle_csv(base / table["file"])
         offset = _number(table.get("speed_offset_m_s", 0.0), "cycle.speed_offset_m_s", src)
-        return cycle.with_offset(offset)
+        start = _number(table.get("start_s", 0.0), "cycle.start_s", src)
+        return cycle.with_offset(offset).from_time(start)
     except CycleError as exc:
         raise ScenarioError(f"{src}: cycle: {exc}") from None
 

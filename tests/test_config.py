@@ -70,3 +70,8 @@ def test_side_file_record_round_trips_tuning_and_policy():
     del record["tuning"]
     with pytest.raises(EcuConfigError, match="not an ECU configuration record"):
         config_from_dict(record, "record")
+    # A record from before the minimum speed existed replays without it.
+    record = config_to_dict(config)
+    del record["tuning"]["min_speed_m_s"]
+    assert config_from_dict(record, "record").step.tuning.min_speed_m_s == 0.0
+    assert config.step.tuning.min_speed_m_s == 5.0

@@ -280,6 +280,7 @@ def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path
         (("dcee", "increments_nm"), [1.0, 10.0], "must contain 0"),
         (("dcee", "particles"), 1.5, "[dcee].particles"),
         (("limits", "max_force_error_n"), "x", "[limits].max_force_error_n"),
+        (("limits", "min_speed_m_s"), -1.0, "[limits].min_speed_m_s"),
     ]
     for (table, key), value, message in bad_cases:
         broken = {t: dict(v) for t, v in data.items()}
@@ -308,3 +309,76 @@ def test_tval_is_unavailable_when_the_front_cannot_balance_the_rear_within_its_l
     # Cruising, the same road: available.
     decision, _ = step(x, w, state, a_ref=0.0, peak=1.1)
     assert decision.req_availability
+
+
+def test_minimum_speed_inhibits_tval_on_both_sides_of_its_edge():
+    """TVAL may act only from ``min_speed_m_s`` (5 m/s) of estimated speed on; the
+    always-on baseline ignores it, like the other checks."""
+    edge = TUNING.min_speed_m_s
+    for speed, fast in ((edge - 0.01, False), (edge + 0.01, True)):
+        x, w = belief(d=0.5, spread=0.1, speed=speed)
+        # Half-way up the ramp: the energy switch holds until release_s at w1 = 1.
+        decision, new = step(x, w, TvalState(count=50, energy_on=True))
+        assert decision.req_energy and decision.req_stability and decision.req_availability
+        assert decision.req_speed is fast
+        assert decision.req_active is fast and new.count == (51 if fast else 49)
+        on, _ = step(x, w, TvalState(), policy=TvalPolicy.ALWAYS_ON)
+        assert on.req_active and on.req_speed is fast
+
+
+def test_spin_limit_cuts_to_the_drivers_torque_when_the_belief_overstates_the_grip():
+    """A belief whose D is far too high (1.4) predicts that the spinning wheel still
+    carries about 1.3 kN m, so the cut to its force would leave the torque where it is;
+    the reflex also caps the DCEE torque at the driver's rear torque."""
+    x, w = belief(d=1.4, spread=0.01, speed=20.0)
+    a_ref = 0.3
+    fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+    drv = (fl, fr, rl, rr)
+
+    def rear_after(slip):
+        decision, new = tval_step(
+            x, w, x @ w, 1.4, MODEL, FZ_F, FZ_R, a_ref, drv, 1.4 * FZ_R, 1400.0, slip,
+            True, False, TvalState(rear_nm=1400.0, count=100, energy_on=True), TUNING,
+            TvalPolicy.REGULATED, 10_000_000, 0.5,
+        )  # fmt: skip
+        assert decision.torques_nm[2] == new.rear_nm
+        return new.rear_nm
+
+    assert rear_after(0.1) > 1000.0  # no spin: the DCEE's own step
+    assert rear_after(TUNING.max_rear_slip + 0.01) <= drv[2]
+    assert rear_after(0.8) <= drv[2]
+
+
+def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch):
+    """Measured on short-mixed (seed 7, 6.2 m/s): a rear wheel at a slip of 0.22, past
+    its peak, had its torque cut by 100 N m twice; the front, answering the torque
+    balance, relieved its braking while the regripping wheel's force rose (its inertia
+    gives up speed into the road): +1.0 m/s^2. Past the peak the front now answers at
+    least the present rear force on a cut (peak 0.44 m/s^2 on that run)."""
+    from tval_ecu.core.controller import tval as tval_module
+    from tval_ecu.core.tyre import mu, peak
+
+    x, w = belief(d=0.5, spread=0.005, speed=10.0)
+    kappa_peak = float(peak(10.0, 1.5, 0.5, 0.0)[0])
+    past = 2.0 * kappa_peak
+    # Just above what the present (past-the-peak) force balances: the DCEE cuts by more.
+    applied = VEHICLE.radius_m * float(mu(past, 10.0, 1.5, 0.5, 0.0)) * FZ_R + 30.0
+
+    def front_nm(slip):
+        present = float(mu(slip, 10.0, 1.5, 0.5, 0.0)) * FZ_R
+        x[2] = 10.0 * (1.0 + slip) / VEHICLE.radius_m  # the belief's rear wheel at that slip
+        decision, _ = tval_step(
+            x, w, x @ w, 0.5, MODEL, FZ_F, FZ_R, 0.0, (0.0, 0.0, 0.0, 0.0), present,
+            applied, slip, True, False, TvalState(rear_nm=applied, count=100, energy_on=True),
+            TUNING, TvalPolicy.REGULATED, 10_000_000, 0.5,
+        )  # fmt: skip
+        assert decision.vehicle_nm[2] < applied  # the rear torque is cut
+        f_rr = VEHICLE.rolling_resistance_coeff
+        f_ref = -f_rr * (FZ_F + FZ_R)
+        r = VEHICLE.radius_m
+        return decision.vehicle_nm[0], r * (f_ref - present) + f_rr * r * FZ_F
+
+    got, braking_for_present = front_nm(past)
+    assert got <= braking_for_present + 1e-6
+    monkeypatch.setattr(tval_module, "PAST_PEAK_MIN_SLIP", 10.0)  # without the rule
+    assert front_nm(past)[0] > braking_for_present + 50.0

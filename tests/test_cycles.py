@@ -22,6 +22,23 @@ def test_offset_shifts_every_speed():
         eudc().with_offset(-1.0)
 
 
+def test_from_time_starts_the_cycle_later():
+    c = eudc().with_offset(2.0)
+    late = c.from_time(22.5)
+    assert late.t_s[0] == 0.0 and late.duration_s == pytest.approx(400.0 - 22.5)
+    for t in (0.0, 0.1, 2.5, 3.0, 100.0, 377.5):
+        assert late.speed_at(t) == pytest.approx(c.speed_at(t + 22.5))
+        assert late.accel_at(t) == pytest.approx(c.accel_at(t + 22.5))
+    # Left out: 20 s at 2 m/s, then 2.5 s of the ramp to 15 km/h + 2 m/s (half of it).
+    skipped_m = 20.0 * 2.0 + 2.5 * (2.0 + (2.0 + 0.5 * 15 / 3.6)) / 2
+    assert late.distance_m() == pytest.approx(c.distance_m() - skipped_m)
+    assert c.from_time(0.0) is c
+    assert c.from_time(25.0).t_s[:2] == (0.0, 2.0)  # 25 s is a breakpoint: no duplicate
+    for bad in (-1.0, 400.0, float("nan")):
+        with pytest.raises(CycleError, match=r"start_s = .* must lie in \[0, 400.0\)"):
+            c.from_time(bad)
+
+
 def test_tables_load_and_nedc_ends_with_eudc():
     nedc = builtin_cycle("nedc")
     wltc = builtin_cycle("WLTC3b")

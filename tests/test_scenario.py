@@ -55,6 +55,18 @@ def test_good_file_and_explicit_surface(tmp_path):
     assert s.surfaces.rain_sensor_at(130 * 10**9) == "rain"
 
 
+def test_cycle_start(tmp_path):
+    s = load_scenario(
+        write(
+            tmp_path,
+            GOOD.replace("speed_offset_m_s = 2.0", "speed_offset_m_s = 2.0\nstart_s = 25.0"),
+        )
+    )
+    assert s.cycle.speed_at(0.0) == pytest.approx(15 / 3.6 + 2.0)
+    assert s.duration_s == pytest.approx(375.0)  # the rest of the cycle
+    assert load_scenario("short-mixed").cycle.speed_at(0.0) == pytest.approx(15 / 3.6 + 2.0)
+
+
 def test_rain_sensor_delay(tmp_path):
     text = GOOD.replace('rain_sensor = "rain"', 'rain_sensor = "rain"\nrain_sensor_delay_s = 0.5')
     s = load_scenario(write(tmp_path, text))
@@ -116,6 +128,11 @@ def test_vehicle_override(tmp_path):
             "exactly one of name",
         ),
         (("t_s = 0.0\n", "t_s = 0.0\nrain = 1\n"), r"unknown key surface\[0\].'rain'"),
+        (
+            ("speed_offset_m_s = 2.0", "speed_offset_m_s = 2.0\nstart_s = 400.0"),
+            r"cycle: start_s = 400.0 must lie in \[0, 400.0\)",
+        ),
+        (("speed_offset_m_s = 2.0", "speed_offset_m_s = 2.0\nstart_s = true"), "start_s"),
     ],
 )
 def test_bad_scenarios_name_the_field(tmp_path, change, message):

@@ -14,7 +14,7 @@ from sim_bench.bus_link import BusOptions
 from sim_bench.learning import learning_figures
 from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
-from tval_ecu.config import default_config, with_policy
+from tval_ecu.config import default_config, with_particles, with_policy
 from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.messages import Mode
 
@@ -37,18 +37,17 @@ def tval_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
-    """Measured (seed 7): D error at the cycles' ends +2.5 % (dry, the start-up cycle at
-    2 m/s), +4.0 % (the wet set), +2.3 % (snow); seed 8: +2.5, +4.0, +2.7 %. The start-up
-    cycle at 2 m/s is the weak one (before the reactive front answered the measured slip
-    it ended at +5.7 % with seed 7), so it has its own bound; the others are held to the
-    issue's 5 %.
+    """Measured (seed 7): D error at the cycles' ends +2.1 % (dry, the start-up cycle at
+    6.2 m/s), +1.6 % (the wet set), -0.3 % (snow); seed 8: +1.5, +1.8, +1.3 %. (When the
+    scenario started in EUDC's 2 m/s crawl the start-up cycle had its own 7 % bound: it
+    ended at +2.5 %, and at +5.7 % before the reactive front answered the measured slip.)
     """
     figures = tval_run.summary["tval"]
     cycles = figures["cycles"]
     assert [c["surface"] for c in cycles] == ["dry", "custom@15s", "snow"]
-    for i, c in enumerate(cycles):
+    for c in cycles:
         assert c["t_full_s"] is not None  # w1 reached 1
-        assert abs(c["d_error_end_pct"]) <= (7.0 if i == 0 else 5.0), c
+        assert abs(c["d_error_end_pct"]) <= 5.0, c
         # The maximum rear force's standard deviation at the cycle's end against the
         # prior's (the issue asks for -99.9 %; these runs reach -92 to -99 %).
         assert c["fmax_rear_std_reduction_pct"] >= 90.0, c
@@ -65,7 +64,9 @@ def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
 def test_tval_keeps_the_drivers_acceleration_and_the_motor_limits(tval_run):
     ts, s = tval_run.timeseries, tval_run.summary
     assert s["speed_error_max_kmh"] < 2.0
+    # Measured: RMS 0.062 / 0.050, peak 0.44 / 0.37 m/s^2 (seeds 7 / 8).
     assert s["tval"]["accel_error_active_m_s2"]["rms"] <= 0.2
+    assert s["tval"]["accel_error_active_m_s2"]["peak"] <= 0.5
     torque = ts["torque_nm"]
     assert np.all(torque <= VEHICLE.max_drive_torque_nm)
     assert np.all(torque >= -VEHICLE.max_brake_torque_nm)
@@ -93,6 +94,26 @@ def test_status_shows_the_ramps_and_the_weight_moves_in_delta_p(tval_run):
     # w1 moves by at most 1/Delta_P per 10 ms cycle (0.01, plus the signal's 0.004 step).
     assert np.abs(np.diff(w)).max() <= 0.01 + 0.004 + 1e-9
     assert np.all(w[mode == Mode.TVAL_ACTIVE] >= 0.996)
+
+
+def test_no_tval_below_the_minimum_speed(tmp_path):
+    """short-dry crawls at 2 m/s for 20 s: the energy switch asks for learning (the prior
+    is wide) and the minimum speed (5 m/s) forbids it: TVAL_INHIBITED with REQ_SPEED
+    clear, w1 = 0, the driver's torques."""
+    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=6.0)
+    config = with_particles(default_config(VEHICLE), 1000)
+    ts = run_on_bus(scenario, BusOptions(ecu_config=config, log_path=tmp_path / "b.log")).timeseries
+    crawl = ts["t_s"] > 0.5
+    assert np.all(ts["speed_m_s"][crawl] < 2.5)
+    assert np.all(np.nan_to_num(ts["ecu_blend_weight"]) == 0.0)
+    assert np.all(ts["ecu_req_speed"][crawl] == 0.0)
+    asked = crawl & (ts["ecu_req_energy"] == 1.0)
+    assert asked.sum() > 300
+    assert np.all(ts["ecu_mode"][asked] == Mode.TVAL_INHIBITED)
+    np.testing.assert_allclose(ts["torque_nm"][crawl], ts["torque_driver_nm"][crawl], atol=0.6)
+    # The passive run of short-mixed, at 6.2 m/s and faster, has the flag set throughout.
+    passive = run(TvalPolicy.PASSIVE, tmp_path / "p", duration_s=2.0).timeseries
+    assert np.all(passive["ecu_req_speed"][passive["t_s"] > 0.5] == 1.0)
 
 
 def test_passive_and_always_on_policies(tmp_path):

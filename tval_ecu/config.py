@@ -338,5 +338,7 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
 
 def _tuning_from(data: Mapping[str, Any]) -> TvalTuning:
     values = dict(data)
+    # A record without the key was written by an ECU that had no minimum speed.
+    values.setdefault("min_speed_m_s", 0.0)
     values["increments_nm"] = tuple(float(x) for x in values["increments_nm"])
     return TvalTuning(**values)

@@ -159,6 +159,7 @@ _STATUS_FLAGS = (
     ("EST_REINIT", "est_reinit"),
     ("EST_MEAS_REJECTED", "est_meas_rejected"),
     ("EST_RETRO_RESET", "est_retro_reset"),
+    ("REQ_SPEED", "req_speed"),
 )
 
 

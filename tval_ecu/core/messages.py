@@ -161,6 +161,8 @@ class TvalStatus:
     est_reinit: bool = False
     est_meas_rejected: bool = False
     est_retro_reset: bool = False
+    req_speed: bool = False
+    """The estimated speed is high enough for TVAL (``[limits].min_speed_m_s``)."""
 
 
 @dataclass(frozen=True, slots=True)

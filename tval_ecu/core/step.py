@@ -28,7 +28,8 @@ Arbitration (all torques N m, FL FR RL RR):
   zero.
 - The mode reported in the normal modes follows w1: ``TVAL_RAMP_UP`` / ``TVAL_RAMP_DOWN``
   while it moves, ``TVAL_ACTIVE`` at 1, ``TVAL_INHIBITED`` when the energy switch asks
-  for learning that stability or availability forbids, else ``DRIVER_ONLY``.
+  for learning that stability, availability or the minimum speed forbids, else
+  ``DRIVER_ONLY``.
 
 The ramp of one step moves each wheel torque towards its target by at most
 :math:`\dot T_{max} \Delta t`:
@@ -486,7 +487,9 @@ def _tval_mode(mode: Mode, decision: TvalDecision | None, policy: TvalPolicy) ->
         return Mode.TVAL_ACTIVE
     if decision.weight > 0.0:
         return Mode.TVAL_RAMP_UP if decision.rising else Mode.TVAL_RAMP_DOWN
-    inhibited = decision.req_energy and not (decision.req_stability and decision.req_availability)
+    inhibited = decision.req_energy and not (
+        decision.req_stability and decision.req_availability and decision.req_speed
+    )
     if policy is TvalPolicy.REGULATED and inhibited:
         return Mode.TVAL_INHIBITED
     return Mode.DRIVER_ONLY
@@ -559,6 +562,7 @@ def ecu_step(
         req_energy=decision is not None and decision.req_energy,
         req_stability=decision is not None and decision.req_stability,
         req_availability=decision is not None and decision.req_availability,
+        req_speed=decision is not None and decision.req_speed,
         req_active=decision is not None and decision.req_active,
         fault_wheel_speeds=not inputs.wheel_speeds.valid,
         fault_gnss=not gnss_ok,

@@ -42,6 +42,7 @@ class TvalTuning:
     fz0_n: float = 4000.0
     max_force_error_n: float = 340.0
     max_rear_slip: float = 0.35
+    min_speed_m_s: float = 5.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -89,6 +90,10 @@ class TvalTuning:
             raise TuningError(
                 f"{where}: [limits].max_rear_slip = {self.max_rear_slip} must be in [0.05, 2]"
             )
+        if not (math.isfinite(self.min_speed_m_s) and 0.0 <= self.min_speed_m_s <= 50.0):
+            raise TuningError(
+                f"{where}: [limits].min_speed_m_s = {self.min_speed_m_s} must be in [0, 50]"
+            )
         if not (math.isfinite(self.max_force_error_n) and self.max_force_error_n > 0.0):
             raise TuningError(
                 f"{where}: [limits].max_force_error_n = {self.max_force_error_n} must be > 0"
@@ -113,6 +118,7 @@ _LAYOUT: tuple[tuple[str, str, str, str], ...] = (
     ("stability", "fz0_n", "fz0_n", "float"),
     ("limits", "max_force_error_n", "max_force_error_n", "float"),
     ("limits", "max_rear_slip", "max_rear_slip", "float"),
+    ("limits", "min_speed_m_s", "min_speed_m_s", "float"),
 )
 
 

@@ -19,16 +19,19 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    force is :math:`F_f = F_{ref} - \hat F_r`, with :math:`\hat F_r` in the applied
    torques also bounded by the estimated present rear force plus this cycle's torque
    change (feedback: a rear wheel that spins because the belief's D is still too high
-   gives less than the belief says), and its torque the wheel's
+   gives less than the belief says), and, past the peak of the mean curve, kept at
+   least at the present force when the rear torque is cut (the wheel slows back to its
+   peak and its inertia gives its spin to the road), and its torque the wheel's
    quasi-static balance :math:`u_{k,a} = R F_f + f_{rr} R F_{z,f} + I_w a_{ref} / R`. A
    torque-controlled wheel settles at the slip where the tyre gives that force on the
    stable side of its curve if and only if :math:`|F_f|` is below the tyre's peak
    :math:`\hat D F_{z,f}`: the availability check (:mod:`.regulation`) requires it.
    Spin limit: if the measured rear slip exceeds ``max_rear_slip`` (beyond the peak of
    every road), the DCEE torque is cut at once to 90 % of the torque that the lesser of
-   the estimated present rear force and the estimated peak force balances (a
-   traction-control reflex; the DCEE's 100 N m steps take several cycles, in which a
-   wheel at low speed spins up to a slip of 1 and more).
+   the estimated present rear force and the estimated peak force balances, and never
+   above the driver's own rear torque (a traction-control reflex that does not trust a
+   belief whose D may be too high; the DCEE's 100 N m steps take several cycles, in
+   which a wheel at low speed spins up to a slip of 1 and more).
 3. **Regulation**: energy switch on :math:`S^2_k / S^2_{k+1|k}`, whose reset point is
    tested only after ``release_s`` at :math:`w_1 = 1`, or at :math:`w_1 = 0` (the
    predicted variance assumes
@@ -39,7 +42,8 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    cornering stiffnesses at the TVAL forces, with the estimated peak friction
    :math:`\hat D` as the tyre's :math:`\mu`; availability, plus the requirement that the
    action's total force after the motor limits stays within ``max_force_error_n`` of
-   the driver's demand.
+   the driver's demand; speed: the estimated speed is at least ``min_speed_m_s`` (below
+   it a wheel past its peak spins up faster than a 100 Hz loop can hold it there).
 4. **Input management**: request counter and weight :math:`w_1`. Eq. linmapweight
    blends the DCEE (rear) wheel, :math:`u_{veh,r} = w_1 u_{k,d} + (1 - w_1) u_{driver,r}`,
    and the reactive (front) wheel is solved as above for that blended rear torque. At
@@ -76,7 +80,7 @@ from tval_ecu.core.controller.regulation import (
 )
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_particles
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, dmu_dkappa, mu_particles
 from tval_ecu.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -93,6 +97,10 @@ class TvalPolicy(enum.Enum):
 #: The spin limit cuts the DCEE torque to this fraction of the force the rear tyre can
 #: give (the lesser of its estimated present force and the estimated peak).
 SPIN_CUT = 0.9
+
+#: Below this slip ratio every Magic Formula curve of the prior box still rises (the
+#: box's earliest peak is at 0.029: B = 21, C = 1.7, E = -12).
+PAST_PEAK_MIN_SLIP = 0.02
 
 #: The policies' names (``--tval-policy``, ``[tval].policy``).
 POLICY_NAMES = tuple(p.value for p in TvalPolicy)
@@ -127,6 +135,8 @@ class TvalDecision:
     req_energy: bool
     req_stability: bool
     req_availability: bool
+    req_speed: bool
+    """The estimated speed is at least ``min_speed_m_s``."""
     req_active: bool
     rising: bool
     """Whether the counter went up this cycle (ramping towards TVAL)."""
@@ -248,6 +258,13 @@ def tval_step(
         speed = float(mean_state[0])
         rear_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
     present_n = rear_force_now_n
+    # Past the peak of the mean curve (a falling friction), a torque cut does not lower
+    # the tyre force at once: the wheel slows back towards the peak and its inertia keeps
+    # the force at or above the present one meanwhile. (No curve of the prior box peaks
+    # below a slip of PAST_PEAK_MIN_SLIP, so cruising cycles skip the evaluation.)
+    past_peak = abs(rear_slip) > PAST_PEAK_MIN_SLIP and bool(
+        dmu_dkappa(abs(rear_slip), *(float(mean_state[i]) for i in range(3, 7))) < 0.0
+    )
     if abs(rear_slip) > tuning.max_rear_slip:
         # Spinning: the force now is the belief's friction at the measured slip (on the
         # flat part of the curve the slip's noise hardly matters), without the
@@ -257,10 +274,15 @@ def tval_step(
         grip_n = SPIN_CUT * min(abs(present_n), max(peak_mu, 0.0) * fz_rear_n)
         if not math.isfinite(grip_n):
             grip_n = 0.0
+        # Never above the driver's own rear torque either: a belief that overstates the
+        # grip (its D too high) would otherwise keep a spinning wheel spinning, and the
+        # estimator's gate then rejects the wheel speeds that would correct it.
         if rear_slip > 0.0:
-            rear = min(rear, r * grip_n + f_rr * r * fz_rear_n + inertia_nm)
+            rear = min(rear, r * grip_n + f_rr * r * fz_rear_n + inertia_nm, max(driver_nm[2], 0.0))
         else:
-            rear = max(rear, -r * grip_n + f_rr * r * fz_rear_n + inertia_nm)
+            rear = max(
+                rear, -r * grip_n + f_rr * r * fz_rear_n + inertia_nm, min(driver_nm[2], 0.0)
+            )
 
     def reactive(rear_nm: float, feedback: bool = False) -> tuple[float, float, float]:
         # Expected rear force at rear_nm (torque balance capped by each particle's peak,
@@ -275,8 +297,12 @@ def tval_step(
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
                 f_rear = min(f_rear, present_n + max(change_n, 0.0))
+                if past_peak and rear_slip > 0.0:
+                    f_rear = max(f_rear, present_n)
             else:
                 f_rear = max(f_rear, present_n + min(change_n, 0.0))
+                if past_peak and rear_slip < 0.0:
+                    f_rear = min(f_rear, present_n)
         f_front = force_ref - f_rear
         return f_rear, f_front, r * f_front + f_rr * r * fz_front_n + inertia_nm
 
@@ -320,8 +346,9 @@ def tval_step(
         # has not been, so the reset point is tested only after release_s at w1 = 1, or
         # once w1 is back at 0 (the other checks stopped the ramp).
         energy = dwell < release_steps(tuning, period_ns)
+    fast = float(mean_state[0]) >= tuning.min_speed_m_s
     if policy is TvalPolicy.REGULATED:
-        request = energy and stable and available
+        request = energy and stable and available and fast
     else:
         request = policy is TvalPolicy.ALWAYS_ON
     request = request and not degraded
@@ -342,6 +369,7 @@ def tval_step(
         req_energy=energy,
         req_stability=stable,
         req_availability=available,
+        req_speed=fast,
         req_active=request and allowed,
         rising=count > state.count,
         k_us=k_us,
