@@ -220,9 +220,24 @@ def test_blend():
     assert blend(0.25, 500.0, 100.0) == 200.0
 
 
-def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak=0.5):
-    fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
-    drv = (fl, fr, rl, rr)
+def step(
+    x,
+    w,
+    state,
+    a_ref=0.0,
+    allowed=True,
+    policy=TvalPolicy.REGULATED,
+    peak=0.5,
+    present_n=math.nan,
+    applied_nm=0.0,
+    slip=math.nan,
+    driver=None,
+):
+    """One tval_step on a toy belief; ``driver`` defaults to the driver's torques for
+    ``a_ref``, ``present_n`` / ``applied_nm`` / ``slip`` to no feedback and no measured slip."""
+    if driver is None:
+        fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+        driver = (fl, fr, rl, rr)
     return tval_step(
         x,
         w,
@@ -232,10 +247,10 @@ def step(x, w, state, a_ref=0.0, allowed=True, policy=TvalPolicy.REGULATED, peak
         FZ_F,
         FZ_R,
         a_ref,
-        drv,
-        math.nan,
-        0.0,
-        math.nan,
+        driver,
+        present_n,
+        applied_nm,
+        slip,
         allowed,
         False,
         state,
@@ -332,21 +347,20 @@ def test_spin_limit_cuts_to_the_drivers_torque_when_the_belief_overstates_the_gr
     the reflex also caps the DCEE torque at the driver's rear torque."""
     x, w = belief(d=1.4, spread=0.01, speed=20.0)
     a_ref = 0.3
-    fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
-    drv = (fl, fr, rl, rr)
+    driver_rear_nm = float(driver_wheel_torques(a_ref, VEHICLE)[2])
+    state = TvalState(rear_nm=1400.0, count=100, energy_on=True)
 
     def rear_after(slip):
-        decision, new = tval_step(
-            x, w, x @ w, 1.4, MODEL, FZ_F, FZ_R, a_ref, drv, 1.4 * FZ_R, 1400.0, slip,
-            True, False, TvalState(rear_nm=1400.0, count=100, energy_on=True), TUNING,
-            TvalPolicy.REGULATED, 10_000_000, 0.5,
+        decision, new = step(
+            x, w, state, a_ref=a_ref, peak=1.4, present_n=1.4 * FZ_R, applied_nm=1400.0,
+            slip=slip,
         )  # fmt: skip
         assert decision.torques_nm[2] == new.rear_nm
         return new.rear_nm
 
     assert rear_after(0.1) > 1000.0  # no spin: the DCEE's own step
-    assert rear_after(TUNING.max_rear_slip + 0.01) <= drv[2]
-    assert rear_after(0.8) <= drv[2]
+    assert rear_after(TUNING.max_rear_slip + 0.01) <= driver_rear_nm
+    assert rear_after(0.8) <= driver_rear_nm
 
 
 def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch):
@@ -367,10 +381,10 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
     def front_nm(slip):
         present = float(mu(slip, 10.0, 1.5, 0.5, 0.0)) * FZ_R
         x[2] = 10.0 * (1.0 + slip) / VEHICLE.radius_m  # the belief's rear wheel at that slip
-        decision, _ = tval_step(
-            x, w, x @ w, 0.5, MODEL, FZ_F, FZ_R, 0.0, (0.0, 0.0, 0.0, 0.0), present,
-            applied, slip, True, False, TvalState(rear_nm=applied, count=100, energy_on=True),
-            TUNING, TvalPolicy.REGULATED, 10_000_000, 0.5,
+        state = TvalState(rear_nm=applied, count=100, energy_on=True)
+        decision, _ = step(
+            x, w, state, present_n=present, applied_nm=applied, slip=slip,
+            driver=(0.0, 0.0, 0.0, 0.0),
         )  # fmt: skip
         assert decision.vehicle_nm[2] < applied  # the rear torque is cut
         f_rr = VEHICLE.rolling_resistance_coeff

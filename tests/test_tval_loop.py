@@ -22,11 +22,10 @@ SCENARIO = load_scenario("short-mixed")
 VEHICLE = SCENARIO.vehicle
 
 
-def run(policy, tmp_path, duration_s=None):
-    scenario = SCENARIO
+def run(policy, tmp_path, duration_s=None, scenario=SCENARIO, particles=None):
     if duration_s is not None:
         scenario = dataclasses.replace(scenario, duration_s=duration_s)
-    config = with_policy(default_config(VEHICLE), policy)
+    config = with_particles(with_policy(default_config(VEHICLE), policy), particles)
     return run_on_bus(scenario, BusOptions(ecu_config=config, log_path=tmp_path / "bus.log"))
 
 
@@ -100,9 +99,8 @@ def test_no_tval_below_the_minimum_speed(tmp_path):
     """short-dry crawls at 2 m/s for 20 s: the energy switch asks for learning (the prior
     is wide) and the minimum speed (5 m/s) forbids it: TVAL_INHIBITED with REQ_SPEED
     clear, w1 = 0, the driver's torques."""
-    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=6.0)
-    config = with_particles(default_config(VEHICLE), 1000)
-    ts = run_on_bus(scenario, BusOptions(ecu_config=config, log_path=tmp_path / "b.log")).timeseries
+    crawl_run = run(TvalPolicy.REGULATED, tmp_path / "c", 6.0, load_scenario("short-dry"), 1000)
+    ts = crawl_run.timeseries
     crawl = ts["t_s"] > 0.5
     assert np.all(ts["speed_m_s"][crawl] < 2.5)
     assert np.all(np.nan_to_num(ts["ecu_blend_weight"]) == 0.0)

@@ -258,13 +258,6 @@ def tval_step(
         speed = float(mean_state[0])
         rear_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
     present_n = rear_force_now_n
-    # Past the peak of the mean curve (a falling friction), a torque cut does not lower
-    # the tyre force at once: the wheel slows back towards the peak and its inertia keeps
-    # the force at or above the present one meanwhile. (No curve of the prior box peaks
-    # below a slip of PAST_PEAK_MIN_SLIP, so cruising cycles skip the evaluation.)
-    past_peak = abs(rear_slip) > PAST_PEAK_MIN_SLIP and bool(
-        dmu_dkappa(abs(rear_slip), *(float(mean_state[i]) for i in range(3, 7))) < 0.0
-    )
     if abs(rear_slip) > tuning.max_rear_slip:
         # Spinning: the force now is the belief's friction at the measured slip (on the
         # flat part of the curve the slip's noise hardly matters), without the
@@ -284,6 +277,11 @@ def tval_step(
                 rear, -r * grip_n + f_rr * r * fz_rear_n + inertia_nm, min(driver_nm[2], 0.0)
             )
 
+    def past_peak() -> bool:
+        # The mean parameters' curve falls at the measured slip.
+        b, c, d, e = (float(mean_state[i]) for i in range(3, 7))
+        return bool(dmu_dkappa(abs(rear_slip), b, c, d, e) < 0.0)
+
     def reactive(rear_nm: float, feedback: bool = False) -> tuple[float, float, float]:
         # Expected rear force at rear_nm (torque balance capped by each particle's peak,
         # past which the wheel spins up instead), the front force that completes the
@@ -293,16 +291,20 @@ def tval_step(
         # less than the belief says, and the front must not brake against the rest.
         balance_n = (rear_nm - f_rr * r * fz_rear_n - inertia_nm) / r
         f_rear = float(capped_force_n(weights, d_row, fz_rear_n, balance_n))
+        # Past the peak of the mean curve (a falling friction), a cut does not lower the
+        # force at once: the wheel slows back towards the peak and its inertia keeps the
+        # force at or above the present one meanwhile (checked only where it would
+        # bound the force, so cruising cycles skip the evaluation).
         if feedback and math.isfinite(present_n):
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
                 f_rear = min(f_rear, present_n + max(change_n, 0.0))
-                if past_peak and rear_slip > 0.0:
-                    f_rear = max(f_rear, present_n)
+                if rear_slip > PAST_PEAK_MIN_SLIP and f_rear < present_n and past_peak():
+                    f_rear = present_n
             else:
                 f_rear = max(f_rear, present_n + min(change_n, 0.0))
-                if past_peak and rear_slip < 0.0:
-                    f_rear = min(f_rear, present_n)
+                if rear_slip < -PAST_PEAK_MIN_SLIP and f_rear > present_n and past_peak():
+                    f_rear = present_n
         f_front = force_ref - f_rear
         return f_rear, f_front, r * f_front + f_rr * r * fz_front_n + inertia_nm
 
