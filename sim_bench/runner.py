@@ -74,6 +74,7 @@ STATUS_FLAG_KEYS = tuple(
         "est_meas_rejected",
         "est_retro_reset",
         "req_speed",
+        "fault_mcu",
     )
 )
 #: The ECU's TVAL_STATUS as the bench received it (blend weight and flags; NaN before

@@ -75,3 +75,9 @@ def test_side_file_record_round_trips_tuning_and_policy():
     del record["tuning"]["min_speed_m_s"]
     assert config_from_dict(record, "record").step.tuning.min_speed_m_s == 0.0
     assert config.step.tuning.min_speed_m_s == 5.0
+    # Nor the wait for D to settle: it releases at release_s, as that ECU did.
+    record = config_to_dict(config)
+    for key in ("settle_window_s", "settle_tol", "max_dwell_s"):
+        del record["tuning"][key]
+    assert config_from_dict(record, "record").step.tuning.max_dwell_s == 0.0
+    assert config.step.tuning.max_dwell_s == 2.0

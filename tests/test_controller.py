@@ -26,7 +26,15 @@ from tval_ecu.core.controller.tuning import (
     load_tuning,
     parse_tuning,
 )
-from tval_ecu.core.controller.tval import TvalPolicy, TvalState, delta_p_steps, tval_step
+from tval_ecu.core.controller.tval import (
+    TvalPolicy,
+    TvalState,
+    delta_p_steps,
+    release_steps,
+    settle_steps,
+    settling,
+    tval_step,
+)
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.tomlfile import read_toml
@@ -232,6 +240,7 @@ def step(
     applied_nm=0.0,
     slip=math.nan,
     driver=None,
+    tuning=TUNING,
 ):
     """One tval_step on a toy belief; ``driver`` defaults to the driver's torques for
     ``a_ref``, ``present_n`` / ``applied_nm`` / ``slip`` to no feedback and no measured slip."""
@@ -254,7 +263,7 @@ def step(
         allowed,
         False,
         state,
-        TUNING,
+        tuning,
         policy,
         10_000_000,
         0.5,
@@ -296,6 +305,9 @@ def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path
         (("dcee", "particles"), 1.5, "[dcee].particles"),
         (("limits", "max_force_error_n"), "x", "[limits].max_force_error_n"),
         (("limits", "min_speed_m_s"), -1.0, "[limits].min_speed_m_s"),
+        (("energy", "settle_window_s"), 0.0, "[energy].settle_window_s"),
+        (("energy", "settle_tol"), -0.1, "[energy].settle_tol"),
+        (("energy", "max_dwell_s"), 61.0, "[energy].max_dwell_s"),
     ]
     for (table, key), value, message in bad_cases:
         broken = {t: dict(v) for t, v in data.items()}
@@ -396,3 +408,67 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
     assert got <= braking_for_present + 1e-6
     monkeypatch.setattr(tval_module, "PAST_PEAK_MIN_SLIP", 10.0)  # without the rule
     assert front_nm(past)[0] > braking_for_present + 50.0
+
+
+def test_settling_compares_whole_window_means_against_the_tolerance():
+    """Window means of D over ``window`` cycles at w1 = 1, tested at each window's end:
+    never settled before two whole windows, nor where a mean is not finite; settled on
+    one side of the tolerance and not on the other; off full weight it starts over."""
+    window, tol = 4, 0.01
+
+    def run(values):
+        state, verdicts = TvalState(), []
+        for dwell, d in enumerate(values, start=1):
+            d_sum, d_mean, settled = settling(state, d, dwell, window, tol)
+            state = dataclasses.replace(
+                state, d_window_sum=d_sum, d_window_mean=d_mean, d_settled=settled
+            )
+            verdicts.append(settled)
+        return state, verdicts
+
+    state, verdicts = run([0.5] * 8)
+    assert verdicts == [False] * 7 + [True] and state.d_window_mean == 0.5
+    # The second window's mean 0.9 % / 1.1 % above the first's: inside / outside.
+    for rise, inside in ((0.009, True), (0.011, False)):
+        _, verdicts = run([0.5] * 4 + [0.5 * (1.0 + rise)] * 4)
+        assert verdicts[-1] is inside
+    _, verdicts = run([0.5] * 4 + [math.nan] + [0.5] * 3 + [0.5] * 4)
+    assert verdicts[7] is False and verdicts[11] is False
+    d_sum, d_mean, settled = settling(state, 0.5, 0, window, tol)
+    assert d_sum == 0.0 and math.isnan(d_mean) and not settled
+
+
+def test_energy_switch_waits_for_d_to_settle_for_at_most_max_dwell():
+    """After release_s at w1 = 1 the switch releases only once D has settled, or after
+    max_dwell_s; with max_dwell_s = 0 (an ECU record from before the rule) at release_s.
+    The free-rolling belief's variance ratio is 1.0006: alone, it would release at once."""
+    x, w = belief(d=0.5, spread=0.01)
+    n = delta_p_steps(TUNING, 10_000_000)
+    release = release_steps(TUNING, 10_000_000)
+    window, max_dwell = settle_steps(TUNING, 10_000_000)
+    assert (release, window, max_dwell) == (50, 10, 200)
+    at_full = TvalState(count=n, energy_on=True, dwell_count=release)
+    held, state = step(x, w, at_full)
+    assert held.req_energy and held.req_active and state.dwell_count == release + 1
+    released, state = step(x, w, dataclasses.replace(at_full, d_settled=True))
+    assert not released.req_energy and state.dwell_count == 0 and released.weight == 0.99
+    timed_out, _ = step(x, w, dataclasses.replace(at_full, dwell_count=max_dwell - 1))
+    assert not timed_out.req_energy
+    old, _ = step(x, w, at_full, tuning=dataclasses.replace(TUNING, max_dwell_s=0.0))
+    assert not old.req_energy
+
+    def release_dwell(peaks):
+        # The cycle at w1 = 1 (counted from 1) in which the switch released; the DCEE
+        # torque is put back at 0 each cycle, so that the rollouts stay free-rolling.
+        state = TvalState(count=n, energy_on=True)
+        for k, peak in enumerate(peaks, start=1):
+            decision, state = step(x, w, state, peak=peak)
+            state = dataclasses.replace(state, rear_nm=0.0, front_nm=0.0)
+            if not decision.req_energy:
+                return k
+        raise AssertionError("never released")
+
+    # A steady D settles after two windows: released at release_s. One that rises by
+    # 1 % per window (twice the tolerance) never settles: released at max_dwell_s.
+    assert release_dwell([0.5] * 300) == release
+    assert release_dwell([0.5 * 1.01 ** (k // window) for k in range(300)]) == max_dwell

@@ -1,13 +1,16 @@
+import copy
 import dataclasses
 
 import numpy as np
 import pytest
 
 from tval_ecu.core.allocation import driver_wheel_torques
+from tval_ecu.core.controller.tval import TvalState
 from tval_ecu.core.messages import (
     DriverDemand,
     EcuInputs,
     GnssSpeed,
+    McuStatus,
     Mode,
     RainLight,
     Received,
@@ -17,7 +20,13 @@ from tval_ecu.core.messages import (
     TvalSafety,
     WheelSpeeds,
 )
-from tval_ecu.core.step import EcuParams, EcuState, ecu_step
+from tval_ecu.core.step import (
+    EcuParams,
+    EcuState,
+    applied_torques,
+    ecu_step,
+    mcu_fallback,
+)
 from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
@@ -167,3 +176,61 @@ def test_bad_parameters_raise():
         dataclasses.replace(PARAMS, fallback_ramp_nm_s=0.0)
     with pytest.raises(ValueError, match="period_ns"):
         dataclasses.replace(PARAMS, period_ns=0)
+
+
+def test_applied_torques_follow_the_mcus_own_fallback_at_the_motor_rate():
+    """While MCU_STATUS reports the motor controller's driver fallback, the torques the
+    estimator is given are the driver's, reached from what was applied at the motor's
+    rate, not the ECU's commands; a silent, invalid or normal MCU_STATUS leaves them the
+    commands."""
+    commanded = (-500.0, -500.0, 900.0, 900.0)
+    state = dataclasses.replace(EcuState(), torque_nm=commanded, applied_nm=commanded)
+    target = drv(0.5)
+
+    def with_mcu(mcu):
+        return dataclasses.replace(inputs(0, 0.5), mcu=mcu)
+
+    for mcu in (
+        None,
+        Received(McuStatus(False, False, 0), OK),
+        Received(McuStatus(True, True, 0), RxStatus.TIMEOUT),
+    ):
+        assert not mcu_fallback(with_mcu(mcu))
+        assert applied_torques(with_mcu(mcu), target, state, PARAMS) == commanded
+    fallback = with_mcu(Received(McuStatus(True, True, 0), OK))
+    assert mcu_fallback(fallback)
+    applied = applied_torques(fallback, target, state, PARAMS)
+    for a, c, t in zip(applied, commanded, target, strict=True):
+        assert a == pytest.approx(c + max(-RATE, min(RATE, t - c)))
+    # Without a valid driver request the MCU applies no torque.
+    assert applied_torques(fallback, None, state, PARAMS) == (-300.0, -300.0, 700.0, 700.0)
+
+
+def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
+    """TVAL at full weight on a running estimator: a cycle in which MCU_STATUS reports the
+    MCU's fallback clears the request (w1 = 0, FAULT_MCU set); the same cycle without it
+    keeps TVAL acting."""
+    params = dataclasses.replace(
+        PARAMS, estimator=dataclasses.replace(PARAMS.estimator, n_particles=200)
+    )
+
+    def fresh(k):
+        inp = inputs(k, 0.5)
+        return dataclasses.replace(
+            inp,
+            wheel_speeds=dataclasses.replace(inp.wheel_speeds, fresh=True),
+            gnss=dataclasses.replace(inp.gnss, fresh=True),
+        )
+
+    state = EcuState.initial(params)
+    for k in range(60):
+        _, state = ecu_step(fresh(k), state, params)
+    assert state.filter is not None and state.filter.initialised
+    active = dataclasses.replace(state, tval=TvalState(count=100, energy_on=True))
+    normal = dataclasses.replace(fresh(60), mcu=Received(McuStatus(False, False, 0), OK))
+    fallback = dataclasses.replace(normal, mcu=Received(McuStatus(True, True, 0), OK))
+    out, _ = ecu_step(normal, copy.deepcopy(active), params)
+    assert out.status.blend_weight > 0.9 and not out.status.fault_mcu
+    out, new = ecu_step(fallback, copy.deepcopy(active), params)
+    assert out.status.blend_weight == 0.0 and out.status.fault_mcu
+    assert not out.status.req_active and new.tval.count == 0

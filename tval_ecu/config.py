@@ -340,5 +340,7 @@ def _tuning_from(data: Mapping[str, Any]) -> TvalTuning:
     values = dict(data)
     # A record without the key was written by an ECU that had no minimum speed.
     values.setdefault("min_speed_m_s", 0.0)
+    # Nor, without these keys, one that waited for D to settle before releasing.
+    values.setdefault("max_dwell_s", 0.0)
     values["increments_nm"] = tuple(float(x) for x in values["increments_nm"])
     return TvalTuning(**values)

@@ -160,6 +160,7 @@ _STATUS_FLAGS = (
     ("EST_MEAS_REJECTED", "est_meas_rejected"),
     ("EST_RETRO_RESET", "est_retro_reset"),
     ("REQ_SPEED", "req_speed"),
+    ("FAULT_MCU", "fault_mcu"),
 )
 
 

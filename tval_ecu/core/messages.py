@@ -133,6 +133,8 @@ class EcuInputs:
     driver: Received[DriverDemand]
     rain_light: Received[RainLight]
     health: RuntimeHealth
+    mcu: Received[McuStatus] | None = None
+    """``MCU_STATUS`` (None: not monitored; then the commands count as applied)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -163,6 +165,8 @@ class TvalStatus:
     est_retro_reset: bool = False
     req_speed: bool = False
     """The estimated speed is high enough for TVAL (``[limits].min_speed_m_s``)."""
+    fault_mcu: bool = False
+    """The motor controller reports its own driver fallback (``MCU_STATUS``)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -2,8 +2,9 @@ r"""The ECU step: one pure function from monitored inputs and state to outputs a
 
 ``ecu_step(inputs, state, params) -> (outputs, state)`` has no I/O and no clock: time
 is ``inputs.t_ns`` and the step period is ``params.period_ns``. The step runs the
-estimator (:mod:`tval_ecu.core.estimator`) on the fresh measurements with the torques it
-commanded in the previous cycle, then the TVAL controller
+estimator (:mod:`tval_ecu.core.estimator`) on the fresh measurements with the torques
+applied over the previous cycle (its own commands, or the motor controller's fallback
+torques while ``MCU_STATUS`` reports one: :func:`applied_torques`), then the TVAL controller
 (:mod:`tval_ecu.core.controller`) on the updated belief, then the torque arbiter.
 
 Arbitration (all torques N m, FL FR RL RR):
@@ -12,7 +13,9 @@ Arbitration (all torques N m, FL FR RL RR):
   (:func:`~tval_ecu.core.allocation.driver_wheel_torques`), blended with the TVAL
   action, :math:`U_{veh} = w_1 U_{tv} + (1 - w_1) U_{driver}` (eq. linmapweight). TVAL
   may act only in the normal modes (``DRIVER_ONLY`` and the ``TVAL_*`` modes), with
-  valid wheel speeds, GNSS and driver demand and a valid estimate; otherwise its request
+  valid wheel speeds, GNSS and driver demand and a valid estimate, and while the motor
+  controller applies the commands (no fallback in ``MCU_STATUS``; ``FAULT_MCU`` shows
+  it); otherwise its request
   counter is cleared (w1 = 0) and the fallbacks below bring the torques to the driver's.
 - ``INIT``: until every required input has been valid; the output ramps from zero to
   the target (no TVAL action exists yet to hold).
@@ -159,6 +162,9 @@ class EcuState:
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
     tval: TvalState = field(default_factory=TvalState)
+    applied_nm: Torques = ZERO_TORQUES
+    """The torques the motors applied over the last cycle, as the estimator models them
+    (the command, or the motor controller's own fallback, :func:`applied_torques`)."""
     overrun_run: int = 0
     clean_run: int = 0
     degraded: bool = False
@@ -312,6 +318,36 @@ def arbitrate(
     return out, new
 
 
+def mcu_fallback(inputs: EcuInputs) -> bool:
+    """Whether a valid ``MCU_STATUS`` says the motors apply the MCU's driver fallback."""
+    mcu = inputs.mcu
+    return mcu is not None and mcu.valid and mcu.message is not None and mcu.message.driver_fallback
+
+
+def applied_torques(
+    inputs: EcuInputs, target: Torques | None, state: EcuState, params: EcuParams
+) -> Torques:
+    r"""The torques the motors applied over the last cycle, as far as the ECU can tell.
+
+    The ECU's own command :math:`T_{k-1}`, unless ``MCU_STATUS`` reports the motor
+    controller's fallback (:func:`mcu_fallback`): then the MCU applies the driver's
+    torques :math:`T^*_{drv}` from ``DRIVER_DEMAND`` (zero without a valid request), at
+    most at the motor's rate from what it applied before,
+
+    .. math::
+
+        A_k = A_{k-1} + \mathrm{clip}(T^*_{drv} - A_{k-1},\ -\dot T_{max}\Delta t,\
+              \dot T_{max}\Delta t)
+
+    (a silent or invalid ``MCU_STATUS`` counts as the commands being applied).
+    """
+    if not mcu_fallback(inputs):
+        return state.torque_nm
+    rate_nm = params.vehicle.max_torque_rate_nm_s * params.period_ns / NS_PER_S
+    driver = target if target is not None else ZERO_TORQUES
+    return _towards(state.applied_nm, _clamp(driver, params.vehicle), rate_nm)
+
+
 def _measurements(inputs: EcuInputs) -> Measurements:
     ws, gn = inputs.wheel_speeds, inputs.gnss
     speed = None
@@ -324,9 +360,9 @@ def _measurements(inputs: EcuInputs) -> Measurements:
 
 
 def _run_estimator(
-    inputs: EcuInputs, state: EcuState, params: EcuParams, sensors_ok: bool
+    inputs: EcuInputs, state: EcuState, params: EcuParams, sensors_ok: bool, applied: Torques
 ) -> Estimate | None:
-    """One filter step with the torques of the previous cycle (None: not running yet)."""
+    """One filter step with the torques applied over the last cycle (None: not running yet)."""
     pf = state.filter
     if pf is None:
         return None
@@ -337,7 +373,7 @@ def _run_estimator(
         return None
     rain = inputs.rain_light
     rain_state = rain.message.surface_state if rain.valid and rain.message is not None else None
-    t = state.torque_nm
+    t = applied
     return pf.step(
         meas, 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3]), params.period_ns / NS_PER_S, rain_state
     )
@@ -403,6 +439,7 @@ def _controller(
     sensors_ok: bool,
     target: Torques | None,
     degraded: bool,
+    applied: Torques,
 ) -> tuple[TvalDecision | None, TvalState]:
     """Run the TVAL controller when there is a belief and a driver request to work with."""
     pf = state.filter
@@ -416,6 +453,7 @@ def _controller(
         and drv.accel_request_valid
         and state.mode in NORMAL_MODES
         and not road_changed
+        and not mcu_fallback(inputs)
     )
     tval_state = state.tval
     if road_changed:
@@ -434,7 +472,7 @@ def _controller(
         drv.accel_request_m_s2,
         target,
         est.mu_rear * est.fz_rear_n,
-        0.5 * (state.torque_nm[2] + state.torque_nm[3]),
+        0.5 * (applied[2] + applied[3]),
         _measured_rear_slip(inputs, float(est.mean[0]), pf.model.radius_m),
         allowed,
         degraded,
@@ -524,12 +562,15 @@ def ecu_step(
     target = _driver_target(inputs, params.vehicle)
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
-    est = _run_estimator(inputs, state, params, sensors_ok)
+    applied = applied_torques(inputs, target, state, params)
+    est = _run_estimator(inputs, state, params, sensors_ok, applied)
     if probe is not None:
         probe()
     h = inputs.health
     overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
-    decision, tval_state = _controller(inputs, est, state, params, sensors_ok, target, degraded)
+    decision, tval_state = _controller(
+        inputs, est, state, params, sensors_ok, target, degraded, applied
+    )
     if probe is not None:
         probe()
     torques, new_state = arbitrate(
@@ -541,6 +582,7 @@ def ecu_step(
         new_state,
         mode=_tval_mode(new_state.mode, decision, params.policy),
         tval=tval_state,
+        applied_nm=applied,
         overrun_run=overrun_run,
         clean_run=clean_run,
         degraded=degraded,
@@ -573,6 +615,7 @@ def ecu_step(
         est_reinit=t < new_state.reinit_flag_until_ns,
         est_meas_rejected=t < new_state.rejected_flag_until_ns,
         est_retro_reset=t < new_state.retro_flag_until_ns,
+        fault_mcu=mcu_fallback(inputs),
     )
     counters = state.filter.counters if state.filter is not None else None
     diag_est = TvalDiagEst(

@@ -219,6 +219,7 @@ class EcuApp:
             gnss=self._received("GNSS_SPEED"),
             driver=self._received("DRIVER_DEMAND"),
             rain_light=self._received("RAIN_LIGHT"),
+            mcu=self._received("MCU_STATUS"),
             health=RuntimeHealth(
                 step_time_us=self._step_time_us,
                 overrun_count=self.overrun_count,

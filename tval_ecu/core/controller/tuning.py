@@ -35,6 +35,9 @@ class TvalTuning:
     k_s1: float = 1.25
     k_s2: float = 5.0
     release_s: float = 0.5
+    settle_window_s: float = 0.1
+    settle_tol: float = 0.005
+    max_dwell_s: float = 2.0
     delta_p_s: float = 1.0
     pacejka_n: float = 6.0
     c1_per_rad: float = 16.0
@@ -79,6 +82,16 @@ class TvalTuning:
             )
         if not (math.isfinite(self.release_s) and 0.0 <= self.release_s <= 60.0):
             raise TuningError(f"{where}: [energy].release_s = {self.release_s} must be in [0, 60]")
+        if not (math.isfinite(self.settle_window_s) and 0.001 <= self.settle_window_s <= 10.0):
+            raise TuningError(
+                f"{where}: [energy].settle_window_s = {self.settle_window_s} must be in [0.001, 10]"
+            )
+        if not (math.isfinite(self.settle_tol) and 0.0 <= self.settle_tol <= 1.0):
+            raise TuningError(f"{where}: [energy].settle_tol = {self.settle_tol} must be in [0, 1]")
+        if not (math.isfinite(self.max_dwell_s) and 0.0 <= self.max_dwell_s <= 60.0):
+            raise TuningError(
+                f"{where}: [energy].max_dwell_s = {self.max_dwell_s} must be in [0, 60]"
+            )
         if not (math.isfinite(self.delta_p_s) and 0.0 < self.delta_p_s <= 60.0):
             raise TuningError(f"{where}: [blend].delta_p_s = {self.delta_p_s} must be in (0, 60]")
         if not 2.0 <= self.pacejka_n <= 8.0:
@@ -111,6 +124,9 @@ _LAYOUT: tuple[tuple[str, str, str, str], ...] = (
     ("energy", "k_s1", "k_s1", "float"),
     ("energy", "k_s2", "k_s2", "float"),
     ("energy", "release_s", "release_s", "float"),
+    ("energy", "settle_window_s", "settle_window_s", "float"),
+    ("energy", "settle_tol", "settle_tol", "float"),
+    ("energy", "max_dwell_s", "max_dwell_s", "float"),
     ("blend", "delta_p_s", "delta_p_s", "float"),
     ("stability", "n", "pacejka_n", "float"),
     ("stability", "c1", "c1_per_rad", "float"),

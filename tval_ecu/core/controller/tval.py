@@ -38,7 +38,12 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    the TVAL action applied; while it is still being blended in, the wheel has not been
    where the prediction puts it, and a converged-looking belief learnt at part torque
    would end the cycle before the rear tyre ever worked at its peak; the paper's cycle
-   has 0.5 s at full weight between its ramps); stability from the
+   has 0.5 s at full weight between its ramps), and after that only once the estimated
+   peak friction has settled: the mean of :math:`\hat D` over the last ``settle_window_s``
+   differs from the previous window's by at most ``settle_tol`` of it, or ``max_dwell_s``
+   have passed at :math:`w_1 = 1` (the variance ratio cannot see a mean that is still
+   moving: an over-confident belief says there is nothing left to learn while
+   :math:`\hat D` still falls by 1-2 % per 0.1 s); stability from the
    cornering stiffnesses at the TVAL forces, with the estimated peak friction
    :math:`\hat D` as the tyre's :math:`\mu`; availability, plus the requirement that the
    action's total force after the motor limits stays within ``max_force_error_n`` of
@@ -120,6 +125,12 @@ class TvalState:
     """State of the energy hysteresis switch (tau_p)."""
     dwell_count: int = 0
     """Cycles at w1 = 1 since the energy switch turned on."""
+    d_window_sum: float = 0.0
+    """Sum of the D estimates in the current settling window at w1 = 1."""
+    d_window_mean: float = math.nan
+    """Mean D estimate of the last whole settling window (NaN: none yet)."""
+    d_settled: bool = False
+    """The last whole window's mean moved by at most ``settle_tol`` from the one before."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,6 +167,37 @@ def delta_p_steps(tuning: TvalTuning, period_ns: int) -> int:
 def release_steps(tuning: TvalTuning, period_ns: int) -> int:
     """The minimum dwell at w1 = 1 before the energy switch may release, in cycles."""
     return max(1, round(tuning.release_s * 1e9 / period_ns))
+
+
+def settle_steps(tuning: TvalTuning, period_ns: int) -> tuple[int, int]:
+    """The settling window and the longest wait for D to settle at w1 = 1, in cycles."""
+    return (
+        max(1, round(tuning.settle_window_s * 1e9 / period_ns)),
+        round(tuning.max_dwell_s * 1e9 / period_ns),
+    )
+
+
+def settling(
+    state: TvalState, peak_mu: float, dwell: int, window: int, tol: float
+) -> tuple[float, float, bool]:
+    r"""The settling test's window sum, last window mean and verdict after this cycle.
+
+    Over consecutive windows of ``window`` cycles at :math:`w_1 = 1` (``dwell`` counts
+    them from 1), with :math:`\bar D_j` the mean estimate of window j:
+
+    .. math:: \text{settled} \iff |\bar D_j - \bar D_{j-1}| \le \text{tol}\,|\bar D_j|
+
+    tested at the end of each window (not settled before two whole windows, or where
+    an estimate is not finite). ``dwell = 0`` (not at full weight) starts over.
+    """
+    if dwell <= 0:
+        return 0.0, math.nan, False
+    total = state.d_window_sum + peak_mu
+    if dwell % window:
+        return total, state.d_window_mean, state.d_settled
+    mean = total / window
+    settled = abs(mean - state.d_window_mean) <= tol * abs(mean)  # False for NaN
+    return 0.0, mean, settled
 
 
 def dcee_horizon_s(tuning: TvalTuning, speed_m_s: float, period_s: float) -> float:
@@ -341,13 +383,20 @@ def tval_step(
         state.energy_on, dcee.s2_now_n2, dcee.s2_pred_n2, tuning.k_s1, tuning.k_s2
     )
     n_steps = delta_p_steps(tuning, period_ns)
+    window, max_dwell = settle_steps(tuning, period_ns)
     # Cycles spent at w1 = 1 since the switch turned on.
     dwell = state.dwell_count + (state.count >= n_steps) if state.energy_on else 0
     if state.energy_on and not energy and state.count > 0:
         # The predicted variance assumes U_tv applied; while it is being blended in it
         # has not been, so the reset point is tested only after release_s at w1 = 1, or
         # once w1 is back at 0 (the other checks stopped the ramp).
-        energy = dwell < release_steps(tuning, period_ns)
+        # Nor while D still moves (module docstring), for at most max_dwell_s.
+        energy = dwell < release_steps(tuning, period_ns) or (
+            not state.d_settled and dwell < max_dwell
+        )
+    d_sum, d_mean, d_settled = settling(
+        state, peak_mu, dwell if energy else 0, window, tuning.settle_tol
+    )
     fast = float(mean_state[0]) >= tuning.min_speed_m_s
     if policy is TvalPolicy.REGULATED:
         request = energy and stable and available and fast
@@ -387,6 +436,9 @@ def tval_step(
         count=count,
         energy_on=energy,
         dwell_count=dwell if energy else 0,
+        d_window_sum=d_sum,
+        d_window_mean=d_mean,
+        d_settled=d_settled,
     )
 
 
