@@ -37,11 +37,13 @@ RATE = VEHICLE.max_torque_rate_nm_s * P / 1e9  # the motor: 200 N m per 10 ms st
 OK = RxStatus.OK
 
 
-def inputs(k, accel=1.0, wheels=OK, gnss=OK, driver=OK, accel_valid=True, speed_valid=True):
+def inputs(
+    k, accel=1.0, wheels=OK, gnss=OK, driver=OK, accel_valid=True, speed_valid=True, fresh=False
+):
     return EcuInputs(
         t_ns=k * P,
-        wheel_speeds=Received(WheelSpeeds((20.0, 20.0, 20.0, 20.0)), wheels),
-        gnss=Received(GnssSpeed(6.6, speed_valid), gnss),
+        wheel_speeds=Received(WheelSpeeds((20.0, 20.0, 20.0, 20.0)), wheels, fresh),
+        gnss=Received(GnssSpeed(6.6, speed_valid), gnss, fresh),
         driver=Received(DriverDemand(accel, accel_valid, accel < 0, accel > 0, 10.0), driver),
         rain_light=Received(RainLight("dry", 0.0), OK),
         health=RuntimeHealth(0, 0, False, 0),
@@ -196,14 +198,14 @@ def test_applied_torques_follow_the_mcus_own_fallback_at_the_motor_rate():
         Received(McuStatus(True, True, 0), RxStatus.TIMEOUT),
     ):
         assert not mcu_fallback(with_mcu(mcu))
-        assert applied_torques(with_mcu(mcu), target, state, PARAMS) == commanded
+        assert applied_torques(False, target, state, PARAMS) == commanded
     fallback = with_mcu(Received(McuStatus(True, True, 0), OK))
     assert mcu_fallback(fallback)
-    applied = applied_torques(fallback, target, state, PARAMS)
+    applied = applied_torques(True, target, state, PARAMS)
     for a, c, t in zip(applied, commanded, target, strict=True):
         assert a == pytest.approx(c + max(-RATE, min(RATE, t - c)))
     # Without a valid driver request the MCU applies no torque.
-    assert applied_torques(fallback, None, state, PARAMS) == (-300.0, -300.0, 700.0, 700.0)
+    assert applied_torques(True, None, state, PARAMS) == (-300.0, -300.0, 700.0, 700.0)
 
 
 def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
@@ -213,21 +215,14 @@ def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
     params = dataclasses.replace(
         PARAMS, estimator=dataclasses.replace(PARAMS.estimator, n_particles=200)
     )
-
-    def fresh(k):
-        inp = inputs(k, 0.5)
-        return dataclasses.replace(
-            inp,
-            wheel_speeds=dataclasses.replace(inp.wheel_speeds, fresh=True),
-            gnss=dataclasses.replace(inp.gnss, fresh=True),
-        )
-
     state = EcuState.initial(params)
     for k in range(60):
-        _, state = ecu_step(fresh(k), state, params)
+        _, state = ecu_step(inputs(k, 0.5, fresh=True), state, params)
     assert state.filter is not None and state.filter.initialised
     active = dataclasses.replace(state, tval=TvalState(count=100, energy_on=True))
-    normal = dataclasses.replace(fresh(60), mcu=Received(McuStatus(False, False, 0), OK))
+    normal = dataclasses.replace(
+        inputs(60, 0.5, fresh=True), mcu=Received(McuStatus(False, False, 0), OK)
+    )
     fallback = dataclasses.replace(normal, mcu=Received(McuStatus(True, True, 0), OK))
     out, _ = ecu_step(normal, copy.deepcopy(active), params)
     assert out.status.blend_weight > 0.9 and not out.status.fault_mcu

@@ -325,12 +325,12 @@ def mcu_fallback(inputs: EcuInputs) -> bool:
 
 
 def applied_torques(
-    inputs: EcuInputs, target: Torques | None, state: EcuState, params: EcuParams
+    fallback: bool, target: Torques | None, state: EcuState, params: EcuParams
 ) -> Torques:
     r"""The torques the motors applied over the last cycle, as far as the ECU can tell.
 
     The ECU's own command :math:`T_{k-1}`, unless ``MCU_STATUS`` reports the motor
-    controller's fallback (:func:`mcu_fallback`): then the MCU applies the driver's
+    controller's fallback (``fallback``, :func:`mcu_fallback`): then the MCU applies the driver's
     torques :math:`T^*_{drv}` from ``DRIVER_DEMAND`` (zero without a valid request), at
     most at the motor's rate from what it applied before,
 
@@ -341,7 +341,7 @@ def applied_torques(
 
     (a silent or invalid ``MCU_STATUS`` counts as the commands being applied).
     """
-    if not mcu_fallback(inputs):
+    if not fallback:
         return state.torque_nm
     rate_nm = params.vehicle.max_torque_rate_nm_s * params.period_ns / NS_PER_S
     driver = target if target is not None else ZERO_TORQUES
@@ -440,6 +440,7 @@ def _controller(
     target: Torques | None,
     degraded: bool,
     applied: Torques,
+    fallback: bool,
 ) -> tuple[TvalDecision | None, TvalState]:
     """Run the TVAL controller when there is a belief and a driver request to work with."""
     pf = state.filter
@@ -453,7 +454,7 @@ def _controller(
         and drv.accel_request_valid
         and state.mode in NORMAL_MODES
         and not road_changed
-        and not mcu_fallback(inputs)
+        and not fallback
     )
     tval_state = state.tval
     if road_changed:
@@ -562,14 +563,15 @@ def ecu_step(
     target = _driver_target(inputs, params.vehicle)
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
-    applied = applied_torques(inputs, target, state, params)
+    fallback = mcu_fallback(inputs)
+    applied = applied_torques(fallback, target, state, params)
     est = _run_estimator(inputs, state, params, sensors_ok, applied)
     if probe is not None:
         probe()
     h = inputs.health
     overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
     decision, tval_state = _controller(
-        inputs, est, state, params, sensors_ok, target, degraded, applied
+        inputs, est, state, params, sensors_ok, target, degraded, applied, fallback
     )
     if probe is not None:
         probe()
@@ -615,7 +617,7 @@ def ecu_step(
         est_reinit=t < new_state.reinit_flag_until_ns,
         est_meas_rejected=t < new_state.rejected_flag_until_ns,
         est_retro_reset=t < new_state.retro_flag_until_ns,
-        fault_mcu=mcu_fallback(inputs),
+        fault_mcu=fallback,
     )
     counters = state.filter.counters if state.filter is not None else None
     diag_est = TvalDiagEst(
