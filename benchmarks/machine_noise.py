@@ -62,7 +62,7 @@ def main() -> None:
         x[:3] = cloud[:3]
         model.predict(x, 200.0, 200.0, fz_f, fz_r, 0.01, out)
         dcee_action(
-            cloud, weights, model, 200.0, 200.0, fz_f, fz_r, 0.04, 0.01,
+            cloud, weights, model, 200.0, 0.5, fz_r, 0.04, 0.01,
             (0.0, 1.0, -1.0, 10.0, -10.0, 100.0, -100.0), limits, max_step, 0.05**2,
             1000, 4, 3,
         )  # fmt: skip

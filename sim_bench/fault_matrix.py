@@ -87,7 +87,7 @@ FLAG: Final[dict[str, str | None]] = {
     "bad_crc": "ecu_fault_wheel_speeds",
     "wrong_dlc": "ecu_fault_driver_demand",
     "out_of_range": "ecu_fault_gnss",
-    "stuck_value": None,
+    "stuck_value": "ecu_fault_wheel_speeds",
     "noise_burst": "ecu_est_meas_rejected",
     "gnss_outage": "ecu_fault_gnss",
     "wheel_sensor_dead": "ecu_fault_wheel_speeds",
@@ -101,8 +101,6 @@ NO_DEMAND: Final = frozenset({"wrong_dlc"})
 
 #: Why a kind raises no flag.
 UNFLAGGED: Final = {
-    "stuck_value": "plausible values with a valid counter and CRC: no receive check can "
-    "see them; the estimator's gate does once they disagree with the model",
     "foreign_flood": "foreign IDs are counted and ignored; the ECU's inputs still arrive",
 }
 

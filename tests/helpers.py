@@ -18,7 +18,8 @@ P = 10_000_000
 
 
 def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
-    """Send the ECU's inputs of cycle ``k`` (20 m/s, a 0.5 m/s^2 request, rain)."""
+    """Send the ECU's inputs of cycle ``k`` (wheels at 20 rad/s, GNSS 6.6 m/s, a 0.5 m/s^2
+    request, rain)."""
 
     def tx(name: str, signals: dict[str, SignalValue]) -> None:
         data = DB[name].encode(signals, counters.get(name, 0))
@@ -32,7 +33,10 @@ def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
             )
         )
 
-    tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((20.0, 20.0, 20.0, 20.0))))
+    # A few resolution steps of noise from frame to frame, as a real sensor has (exact
+    # repeats of all four values are flagged as frozen by the ECU).
+    omega = 20.0 + 0.05 * ((7 * k) % 5 - 2)
+    tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((omega, omega, omega, omega))))
     tx("DRIVER_DEMAND", frames.driver_demand_signals(DriverDemand(0.5, True, False, True, 12.0)))
     if k % 10 == 0:
         tx("GNSS_SPEED", frames.gnss_signals(GnssSpeed(6.6, True)))

@@ -81,3 +81,8 @@ def test_side_file_record_round_trips_tuning_and_policy():
         del record["tuning"][key]
     assert config_from_dict(record, "record").step.tuning.max_dwell_s == 0.0
     assert config.step.tuning.max_dwell_s == 2.0
+    # Nor the front's share of a rear force change: it answered all of it.
+    record = config_to_dict(config)
+    del record["tuning"]["front_anticipation"]
+    assert config_from_dict(record, "record").step.tuning.front_anticipation == 1.0
+    assert config.step.tuning.front_anticipation == 0.75

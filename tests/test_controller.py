@@ -76,7 +76,6 @@ def act(x, w, rear_prev, increments=TUNING.increments_nm, rollout_dtype=np.float
         MODEL,
         rear_prev,
         0.0,
-        FZ_F,
         FZ_R,
         0.066,
         DT,
@@ -305,6 +304,8 @@ def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path
         (("dcee", "particles"), 1.5, "[dcee].particles"),
         (("limits", "max_force_error_n"), "x", "[limits].max_force_error_n"),
         (("limits", "min_speed_m_s"), -1.0, "[limits].min_speed_m_s"),
+        (("limits", "front_anticipation"), 0.0, "[limits].front_anticipation"),
+        (("limits", "front_anticipation"), 1.5, "[limits].front_anticipation"),
         (("energy", "settle_window_s"), 0.0, "[energy].settle_window_s"),
         (("energy", "settle_tol"), -0.1, "[energy].settle_tol"),
         (("energy", "max_dwell_s"), 61.0, "[energy].max_dwell_s"),
@@ -390,13 +391,13 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
     # Just above what the present (past-the-peak) force balances: the DCEE cuts by more.
     applied = VEHICLE.radius_m * float(mu(past, 10.0, 1.5, 0.5, 0.0)) * FZ_R + 30.0
 
-    def front_nm(slip):
+    def front_nm(slip, tuning=TUNING):
         present = float(mu(slip, 10.0, 1.5, 0.5, 0.0)) * FZ_R
         x[2] = 10.0 * (1.0 + slip) / VEHICLE.radius_m  # the belief's rear wheel at that slip
         state = TvalState(rear_nm=applied, count=100, energy_on=True)
         decision, _ = step(
             x, w, state, present_n=present, applied_nm=applied, slip=slip,
-            driver=(0.0, 0.0, 0.0, 0.0),
+            driver=(0.0, 0.0, 0.0, 0.0), tuning=tuning,
         )  # fmt: skip
         assert decision.vehicle_nm[2] < applied  # the rear torque is cut
         f_rr = VEHICLE.rolling_resistance_coeff
@@ -407,7 +408,40 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
     got, braking_for_present = front_nm(past)
     assert got <= braking_for_present + 1e-6
     monkeypatch.setattr(tval_module, "PAST_PEAK_MIN_SLIP", 10.0)  # without the rule
-    assert front_nm(past)[0] > braking_for_present + 50.0
+    # (the front answering all of the cut, as when the rule was measured; with the
+    # default share it relieves half as much)
+    assert front_nm(past, dataclasses.replace(TUNING, front_anticipation=1.0))[0] > (
+        braking_for_present + 50.0
+    )
+
+
+def test_reactive_front_answers_the_share_front_anticipation_of_a_rear_step():
+    """Exploring, the rear wheel is at the peak being learnt, where a torque step may or
+    may not move its force. The front answers the share ``front_anticipation`` of the
+    rear force change the belief expects, not all of it (with the whole answer, on
+    eudc-mixed, a +100 N m step at the true peak left 0.44 m/s^2 of error for the cycle
+    before the estimator saw the force); here with shares 1 and 0.5."""
+    x, w = belief(d=0.9, spread=0.01, speed=15.0)
+    r, f_rr = VEHICLE.radius_m, VEHICLE.rolling_resistance_coeff
+    applied = 300.0  # far below the peak: the belief expects the force to follow
+    present = (applied - f_rr * r * FZ_R) / r  # the force that torque balances
+
+    def decide(share):
+        state = TvalState(rear_nm=applied, count=100, energy_on=True)
+        tuning = dataclasses.replace(TUNING, front_anticipation=share)
+        decision, _ = step(
+            x, w, state, peak=0.9, present_n=present, applied_nm=applied,
+            driver=(0.0, 0.0, 0.0, 0.0), tuning=tuning,
+        )  # fmt: skip
+        return decision
+
+    whole, half = decide(1.0), decide(0.5)
+    step_nm = half.vehicle_nm[2] - applied
+    assert step_nm == 100.0 and whole.vehicle_nm[2] == half.vehicle_nm[2]
+    # The whole answer brakes the front for all of the step's force (at a_ref = 0 its
+    # torque then opposes the rear's), the share for half.
+    assert whole.vehicle_nm[0] == pytest.approx(-(applied + step_nm))
+    assert half.vehicle_nm[0] == pytest.approx(whole.vehicle_nm[0] + 0.5 * step_nm)
 
 
 def test_settling_compares_whole_window_means_against_the_tolerance():

@@ -9,6 +9,7 @@ from sim_bench.plant import VehiclePlant
 from sim_bench.runner import make_rngs
 from sim_bench.sensors import SensorConfig, SensorModel
 from sim_bench.surfaces import BUILTIN_SURFACES
+from tval_ecu.core import jit
 from tval_ecu.core.estimator.filter import (
     EstimatorParams,
     Measurements,
@@ -16,7 +17,7 @@ from tval_ecu.core.estimator.filter import (
     log_likelihood,
     move,
 )
-from tval_ecu.core.estimator.model import LongitudinalModel
+from tval_ecu.core.estimator.model import LongitudinalModel, rear_wheel_step_1
 from tval_ecu.core.estimator.smc import (
     LOG_WEIGHT_FLOOR,
     _systematic_indices,
@@ -221,6 +222,41 @@ def test_prediction_is_stable_at_10_ms_from_half_to_40_m_s(speed, surface):
     assert x[0, 0] == pytest.approx(ref[0], abs=2e-3)
     assert x[1, 0] * R == pytest.approx(ref[1] * R, abs=5e-3 + 2e-3 * speed)
     assert x[2, 0] * R == pytest.approx(ref[2] * R, abs=5e-3 + 2e-3 * speed)
+
+
+@pytest.mark.parametrize("speed", [0.5, 2.0, 10.0, 25.0, 40.0])
+@pytest.mark.parametrize("surface", ["dry", "snow"])
+@pytest.mark.parametrize("share_of_peak", [-0.05, 0.8])
+def test_rear_wheel_step_with_the_body_prescribed_is_stable_and_follows_the_reference(
+    speed, surface, share_of_peak
+):
+    """The DCEE's rollouts step the rear wheel alone, the body following a prescribed
+    acceleration (model.rear_wheel_step_1): released from 5 % slip at 10 ms, the slip
+    moves monotonically to its equilibrium, as a 10 us explicit integration does."""
+    t = BUILTIN_SURFACES[surface].tyre
+    fz_r = MODEL.wheel_loads_n(0.0)[1]
+    torque = share_of_peak * t.D * fz_r * R
+    accel = 0.4
+    k, c = MODEL.step_constants(np.dtype(np.float64)), jit.F64
+    b, c_shape, d, e = (float(p) for p in t)
+    v, wr = speed, speed * 1.05 / R
+    v_ref, wr_ref = v, wr
+    slips = []
+    for _ in range(50):
+        wr = rear_wheel_step_1(v, accel * DT, wr, b, c_shape, d, e, torque, fz_r, DT, k, c)
+        v += accel * DT
+        assert math.isfinite(wr)
+        slips.append(float(slip_ratio(wr, v, R)))
+    steps = np.diff(slips)
+    steps = steps[np.abs(steps) > 1e-6]  # the equilibrium's slow drift with the speed
+    assert np.all(steps < 0) or np.all(steps > 0)
+    h = 1e-5
+    for _ in range(round(0.5 / h)):
+        force = mu_and_slope((wr_ref * R - v_ref) / max(abs(v_ref), 0.5), *t)[0] * fz_r
+        wr_ref += h * (torque - R * force - MODEL.rolling * R * fz_r) / VEHICLE.inertia_kg_m2
+        v_ref += h * accel
+    assert v == pytest.approx(v_ref, abs=1e-9)
+    assert wr * R == pytest.approx(wr_ref * R, abs=5e-3 + 2e-3 * speed)
 
 
 def test_forward_euler_at_10_ms_would_diverge_where_the_step_is_stable():

@@ -94,7 +94,7 @@ _PREDICT_SCRIPT = textwrap.dedent(
     w = np.full(1001, 1.0 / 1001)
     increments = (0.0, 1.0, -1.0, 10.0, -10.0, 100.0, -100.0)
     dcee = dcee_action(
-        x, w, model, 400.0, 120.0, 4100.0, 3900.0, 0.05, 0.01, increments, (-2000.0, 2000.0),
+        x, w, model, 400.0, 0.4, 3900.0, 0.05, 0.01, increments, (-2000.0, 2000.0),
         200.0, 0.5, 1001, 4, 3,
     )
     sys.stdout.write(

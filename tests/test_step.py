@@ -21,10 +21,14 @@ from tval_ecu.core.messages import (
     WheelSpeeds,
 )
 from tval_ecu.core.step import (
+    FROZEN_RECOVER_FRAMES,
+    FROZEN_REPEATS,
     EcuParams,
     EcuState,
+    FrozenCheck,
     applied_torques,
     ecu_step,
+    frozen_check,
     mcu_fallback,
 )
 from tval_ecu.vehicle import load_vehicle
@@ -40,9 +44,12 @@ OK = RxStatus.OK
 def inputs(
     k, accel=1.0, wheels=OK, gnss=OK, driver=OK, accel_valid=True, speed_valid=True, fresh=False
 ):
+    # The wheel speeds move by a few resolution steps from frame to frame, as a real
+    # sensor's noise makes them (the frozen-value check would flag exact repeats).
+    omega = 20.0 + 0.05 * ((7 * k) % 5 - 2)
     return EcuInputs(
         t_ns=k * P,
-        wheel_speeds=Received(WheelSpeeds((20.0, 20.0, 20.0, 20.0)), wheels, fresh),
+        wheel_speeds=Received(WheelSpeeds((omega, omega, omega, omega)), wheels, fresh),
         gnss=Received(GnssSpeed(6.6, speed_valid), gnss, fresh),
         driver=Received(DriverDemand(accel, accel_valid, accel < 0, accel > 0, 10.0), driver),
         rain_light=Received(RainLight("dry", 0.0), OK),
@@ -229,3 +236,55 @@ def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
     out, new = ecu_step(fallback, copy.deepcopy(active), params)
     assert out.status.blend_weight == 0.0 and out.status.fault_mcu
     assert not out.status.req_active and new.tval.count == 0
+
+
+def test_frozen_wheel_speeds_are_invalid_until_they_move_again():
+    """A stuck sensor or gateway sends intact frames: the check marks WHEEL_SPEEDS frozen
+    after FROZEN_REPEATS (2) exact repeats of all four values in fresh frames while the
+    car moves, not at rest, not on a stale (not fresh) cycle, and clears it after
+    FROZEN_RECOVER_FRAMES (3) changed frames in a row."""
+    radius = VEHICLE.radius_m
+
+    def feed(values, check=None, fresh=True):
+        check = check or FrozenCheck()
+        statuses = []
+        for omega in values:
+            ws = Received(WheelSpeeds((omega, omega, omega, omega)), OK, fresh)
+            out, check = frozen_check(ws, check, radius)
+            statuses.append(out.status)
+        return statuses, check
+
+    # The first frame, then FROZEN_REPEATS repeats: frozen at the last of them.
+    statuses, check = feed([20.0] * (FROZEN_REPEATS + 1))
+    assert statuses[:-1] == [OK] * FROZEN_REPEATS and statuses[-1] is RxStatus.FROZEN
+    # Changing again: frozen until the FROZEN_RECOVER_FRAMES-th changed frame.
+    moving = [20.0 + 0.025 * (i + 1) for i in range(FROZEN_RECOVER_FRAMES)]
+    statuses, _ = feed(moving, check)
+    assert statuses == [RxStatus.FROZEN] * (FROZEN_RECOVER_FRAMES - 1) + [OK]
+    # A single changed frame among the repeats does not recover it.
+    statuses, _ = feed([20.1, 20.1, 20.1], check)
+    assert statuses == [RxStatus.FROZEN] * 3
+    # At rest (wheel speeds x R below 1 m/s) repeats are normal; stale cycles do not count.
+    assert feed([0.5] * 10)[0] == [OK] * 10
+    assert feed([20.0] * 10, fresh=False)[0] == [OK] * 10
+
+
+def test_frozen_wheel_speeds_hand_tval_back_and_show_as_a_wheel_speed_fault():
+    """In the step, frozen wheel speeds count as invalid: FAULT_WHEEL_SPEEDS, TVAL's
+    request cleared, and the arbiter's hold and ramp to the driver's torques."""
+    params = dataclasses.replace(
+        PARAMS, estimator=dataclasses.replace(PARAMS.estimator, n_particles=200)
+    )
+    state = EcuState.initial(params)
+    for k in range(60):
+        _, state = ecu_step(inputs(k, 0.5, fresh=True), state, params)
+    state = dataclasses.replace(state, tval=TvalState(count=100, energy_on=True))
+    stuck = inputs(59, 0.5, fresh=True).wheel_speeds
+    out = None
+    for k in range(60, 60 + FROZEN_REPEATS):
+        out, state = ecu_step(
+            dataclasses.replace(inputs(k, 0.5, fresh=True), wheel_speeds=stuck), state, params
+        )
+    assert out is not None
+    assert out.status.fault_wheel_speeds and out.status.blend_weight == 0.0
+    assert out.status.mode is Mode.FALLBACK_HOLD and state.tval.count == 0

@@ -342,5 +342,7 @@ def _tuning_from(data: Mapping[str, Any]) -> TvalTuning:
     values.setdefault("min_speed_m_s", 0.0)
     # Nor, without these keys, one that waited for D to settle before releasing.
     values.setdefault("max_dwell_s", 0.0)
+    # Nor, without this one, one whose front wheel answered all of a rear force change.
+    values.setdefault("front_anticipation", 1.0)
     values["increments_nm"] = tuple(float(x) for x in values["increments_nm"])
     return TvalTuning(**values)

@@ -53,6 +53,9 @@ class RxStatus(enum.Enum):
     RECOVERING = "recovering"
     SIGNAL_NOT_AVAILABLE = "signal_not_available"
     """The frame is intact but a signal the ECU needs is SNA (a sensor reports a fault)."""
+    FROZEN = "frozen"
+    """Intact frames whose values repeat exactly while the car moves (a stuck sensor or
+    gateway; :func:`tval_ecu.core.step.frozen_check`)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -34,6 +34,14 @@ Arbitration (all torques N m, FL FR RL RR):
   for learning that stability, availability or the minimum speed forbids, else
   ``DRIVER_ONLY``.
 
+Frozen wheel speeds: ``WHEEL_SPEEDS`` whose four values repeat the previous frame's
+exactly in :data:`FROZEN_REPEATS` fresh frames in a row while a wheel turns faster than
+:data:`FROZEN_MIN_SPEED_M_S` count as invalid (``RxStatus.FROZEN``, ``FAULT_WHEEL_SPEEDS``),
+until :data:`FROZEN_RECOVER_FRAMES` changed frames in a row (:func:`frozen_check`). The
+frames are intact, so the receive monitor cannot see it; a turning wheel's sensor noise
+(0.7 rad/s on the bench, against the signal's 0.025 rad/s resolution) makes an exact
+repeat of all four values about a 1e-8 chance per frame.
+
 The ramp of one step moves each wheel torque towards its target by at most
 :math:`\dot T_{max} \Delta t`:
 
@@ -69,6 +77,8 @@ from tval_ecu.core.messages import (
     EcuInputs,
     EcuOutputs,
     Mode,
+    Received,
+    RxStatus,
     TorqueCommand,
     Torques,
     TvalDiag,
@@ -77,6 +87,7 @@ from tval_ecu.core.messages import (
     TvalLearning,
     TvalSafety,
     TvalStatus,
+    WheelSpeeds,
 )
 from tval_ecu.core.tyre import mu_particles, slip_ratio
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
@@ -91,6 +102,13 @@ ZERO_TORQUES: Torques = (0.0, 0.0, 0.0, 0.0)
 #: How long an estimator event (re-initialisation, gated measurement, retrogressive
 #: reset) stays flagged on TVAL_STATUS (ns).
 EVENT_FLAG_NS = 1_000_000_000
+#: Exact repeats of all four wheel speeds in a row that make them frozen (module docstring).
+FROZEN_REPEATS = 2
+#: Fastest wheel (m/s at the tyre) below which repeats are normal (a car at rest).
+FROZEN_MIN_SPEED_M_S = 1.0
+#: Changed frames in a row that make frozen wheel speeds valid again (as the monitor's
+#: ``frames_to_recover``).
+FROZEN_RECOVER_FRAMES = 3
 
 #: One-sided 95 % quantile of the standard normal: D's lower confidence bound is
 #: mean - 1.645 std for STOP_DIST_MIN.
@@ -149,6 +167,37 @@ class EcuParams:
 
 
 @dataclass(frozen=True, slots=True)
+class FrozenCheck:
+    """The frozen-value check's memory (:func:`frozen_check`)."""
+
+    last: tuple[float, float, float, float] | None = None
+    repeats: int = 0
+    changes: int = 0
+    frozen: bool = False
+
+
+def frozen_check(
+    ws: Received[WheelSpeeds], check: FrozenCheck, radius_m: float
+) -> tuple[Received[WheelSpeeds], FrozenCheck]:
+    """``ws`` marked ``RxStatus.FROZEN`` while its values are frozen (module docstring).
+
+    Only a fresh, valid frame moves the check; the returned message is ``ws`` itself
+    when it is not frozen.
+    """
+    if ws.fresh and ws.valid and ws.message is not None:
+        omega = ws.message.omega_rad_s
+        moving = max(abs(w) for w in omega) * radius_m > FROZEN_MIN_SPEED_M_S
+        same = moving and omega == check.last
+        repeats = check.repeats + 1 if same else 0
+        changes = 0 if same else check.changes + 1
+        frozen = repeats >= FROZEN_REPEATS if not check.frozen else changes < FROZEN_RECOVER_FRAMES
+        check = FrozenCheck(omega, repeats, changes, frozen)
+    if check.frozen:
+        return Received(ws.message, RxStatus.FROZEN, ws.fresh), check
+    return ws, check
+
+
+@dataclass(frozen=True, slots=True)
 class EcuState:
     """Discrete state of the arbiter between steps."""
 
@@ -168,6 +217,8 @@ class EcuState:
     overrun_run: int = 0
     clean_run: int = 0
     degraded: bool = False
+    frozen: FrozenCheck = field(default_factory=FrozenCheck)
+    """The frozen wheel-speed check's memory."""
 
     @classmethod
     def initial(cls, params: EcuParams) -> EcuState:
@@ -202,9 +253,9 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
     # Two steps: the first resamples, the second runs its deferred move.
     pf.step(meas, 0.0, 0.0, 0.01, None)
     pf.step(meas, 0.0, 0.0, 0.01, None)
-    fz_f, fz_r = model.wheel_loads_n(0.0)
+    fz_r = model.wheel_loads_n(0.0)[1]
     dcee_action(
-        pf.particles, pf.weights, model, 0.0, 0.0, fz_f, fz_r, 0.02, 0.01,
+        pf.particles, pf.weights, model, 0.0, 0.0, fz_r, 0.02, 0.01,
         (0.0, 1.0, -1.0), (-100.0, 100.0), 10.0, 0.5, 16, 2, 1,
     )  # fmt: skip
     mu_particles(0.1, *pf.particles[3:7])
@@ -560,6 +611,9 @@ def ecu_step(
     outputs, state
         What to send this cycle and the state for the next.
     """
+    wheel_speeds, frozen = frozen_check(inputs.wheel_speeds, state.frozen, params.vehicle.radius_m)
+    if wheel_speeds is not inputs.wheel_speeds:
+        inputs = replace(inputs, wheel_speeds=wheel_speeds)
     target = _driver_target(inputs, params.vehicle)
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
@@ -585,6 +639,7 @@ def ecu_step(
         mode=_tval_mode(new_state.mode, decision, params.policy),
         tval=tval_state,
         applied_nm=applied,
+        frozen=frozen,
         overrun_run=overrun_run,
         clean_run=clean_run,
         degraded=degraded,

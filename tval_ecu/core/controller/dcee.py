@@ -11,10 +11,19 @@ the belief predicts:
         \sum_i W^i \big| \mu(\kappa^i_{r,k+1|k}(\tau); \Theta^i)\,F_{z,r}
                          - D^i F_{z,r} \big|
 
-with each particle's states advanced over the prediction horizon by the estimator's own
-model
-(:class:`~tval_ecu.core.estimator.model.LongitudinalModel`), the parameters and normal
-loads held (paper: :math:`\Theta_{k+1|k} = \Theta_k`, :math:`F_{z,k+1|k} = F_{z,k}`).
+with each particle's rear wheel advanced over the prediction horizon by the estimator's
+wheel equation and tyre model
+(:func:`~tval_ecu.core.estimator.model.rear_wheel_step_1`), the parameters and normal
+loads held (paper: :math:`\Theta_{k+1|k} = \Theta_k`, :math:`F_{z,k+1|k} = F_{z,k}`), and
+the body following the driver's requested acceleration, :math:`v(t) = v_k + a_{ref} t`:
+that is what the reactive front wheel makes it do (it supplies
+:math:`m a_{ref} / 2 - F_r`, eq. aebopt's last lines), so a candidate's rear force moves
+the front wheel's force, not the car. The front wheel keeps its slip speed
+(:math:`\omega_f R - v` held). Until this version the rollouts ran the whole 3-DOF model
+with the front torque held at the last cycle's, which let a candidate's rear force
+accelerate the body; the front wheel was about half of their work
+(``docs/performance.md``).
+
 The paper nests an expectation over the predicted observations inside the one over the
 belief; for a cost that is a function of the particle alone that inner expectation
 leaves the value unchanged (the law of total expectation), so the sum above is eq.
@@ -32,14 +41,13 @@ every particle predicts none.
 
 The candidates' rollouts run in float32 (the estimator's own belief stays in float64):
 they are only compared with each other and with the belief's peak force, never kept.
-They run in one compiled kernel (:func:`_rollouts_kernel`, with the estimator's own
-per-particle step :func:`~tval_ecu.core.estimator.model.step_1` and float32's shorter
-polynomials, :data:`~tval_ecu.core.jit.F32`); a float32 model step costs half as much
-per particle as a float64 one here (52-55 us for 7,000 particles, 157-165 us for 10,000
-in float64). Over seven steps on diffuse beliefs at 2, 12 and 30 m/s the predicted rear
-slip differs from a float64 rollout by 1.5e-7 to 5.8e-7 (p99; 8.9e-6 at most, at 2 m/s)
-and the friction by under 5e-6; ``tests/test_controller.py`` checks that the choice and
-the predicted variance are those of float64 rollouts.
+They run in one compiled kernel (:func:`_rollouts_kernel`, with
+:func:`~tval_ecu.core.estimator.model.rear_wheel_step_1` and float32's shorter
+polynomials, :data:`~tval_ecu.core.jit.F32`). Over seven steps of 1,000 diffuse particles
+at 2, 12 and 30 m/s the predicted rear slip differs from a float64 rollout by 1.6e-7 to
+1.1e-6 (p99; 2.9e-5 at most, at 2 m/s) and the friction by under 6e-6;
+``tests/test_controller.py`` checks that the choice and the predicted variance are those
+of float64 rollouts.
 
 Two choices the paper leaves open, measured in ``docs/controller.md``:
 
@@ -70,7 +78,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core import jit
-from tval_ecu.core.estimator.model import LongitudinalModel, StepConstants, step_1
+from tval_ecu.core.estimator.model import LongitudinalModel, StepConstants, rear_wheel_step_1
 from tval_ecu.core.estimator.smc import LOG_WEIGHT_FLOOR
 from tval_ecu.core.tyre import mu_and_slope_1
 
@@ -155,8 +163,7 @@ def dcee_action(
     weights: FloatArray,
     model: LongitudinalModel,
     rear_prev_nm: float,
-    front_nm: float,
-    fz_front_n: float,
+    body_accel_m_s2: float,
     fz_rear_n: float,
     horizon_s: float,
     period_s: float,
@@ -176,13 +183,14 @@ def dcee_action(
     particles, weights
         The belief after this cycle's update: (7, N) particles and normalised weights.
     model
-        The estimator's prediction model.
+        The estimator's model (its vehicle constants for the rollouts).
     rear_prev_nm
         u_{k-1,d}: the DCEE wheel torque chosen last cycle (N m).
-    front_nm
-        Front wheel torque assumed over the prediction (N m).
-    fz_front_n, fz_rear_n
-        Normal load per wheel, held over the prediction (N).
+    body_accel_m_s2
+        The body's acceleration over the prediction: the driver's request, which the
+        reactive front wheel completes (module docstring); not finite counts as 0.
+    fz_rear_n
+        Normal load per rear wheel, held over the prediction (N).
     horizon_s
         Prediction horizon of the cost (s).
     period_s
@@ -223,8 +231,7 @@ def dcee_action(
     _rollouts_kernel(
         sub,
         cands.astype(real),
-        real(front_nm),
-        real(fz_front_n),
+        real(body_accel_m_s2 if math.isfinite(body_accel_m_s2) else 0.0),
         real(fz_rear_n),
         real(period_s / substeps),
         substeps,
@@ -349,8 +356,7 @@ def _weighted_var(values: FloatArray, weights: FloatArray, scale: float) -> floa
 def _rollouts_kernel(
     sub: npt.NDArray[np.floating[Any]],
     rear_nm: FloatArray,
-    front_nm: float,
-    fz_f: float,
+    accel: float,
     fz_r: float,
     h_fine: float,
     fine_steps: int,
@@ -367,36 +373,40 @@ def _rollouts_kernel(
 
     Candidate j's copy of particle i is column :math:`j m + i` of ``states`` (v,
     :math:`\omega_f`, :math:`\omega_r`; the parameters are read from ``sub``, not
-    copied). After ``fine_steps`` steps of ``h_fine`` and ``long_steps`` of ``h_long``
-    (:func:`~tval_ecu.core.estimator.model.step_1`): the rear force per wheel
-    :math:`F_r = \mu(\kappa_r) F_{z,r}` and the cost term :math:`|F_r - D F_{z,r}|`, or
-    ``blowup`` :math:`|D| F_{z,r}` where the rollout is not finite (a candidate that
-    blows up is not preferred).
+    copied). The body follows the prescribed acceleration ``accel``,
+    :math:`v(t) = v_0 + a t`, and the front wheel keeps its slip speed,
+    :math:`\omega_f(t) = \omega_{f,0} + a t / R`; the rear wheel takes ``fine_steps``
+    steps of ``h_fine`` and ``long_steps`` of ``h_long``
+    (:func:`~tval_ecu.core.estimator.model.rear_wheel_step_1`). At the horizon: the rear
+    force per wheel :math:`F_r = \mu(\kappa_r) F_{z,r}` and the cost term
+    :math:`|F_r - D F_{z,r}|`, or ``blowup`` :math:`|D| F_{z,r}` where the rollout is not
+    finite (a candidate that blows up is not preferred).
     """
     m = sub.shape[1]
-    for j in range(rear_nm.shape[0]):
+    n_cand = rear_nm.shape[0]
+    for j in range(n_cand):
         for i in range(m):
-            states[0, j * m + i] = sub[0, i]
-            states[1, j * m + i] = sub[1, i]
             states[2, j * m + i] = sub[2, i]
+    t = c.zero
     for s in range(fine_steps + long_steps):
         h = h_fine if s < fine_steps else h_long
-        for j in range(rear_nm.shape[0]):
+        dv = accel * h
+        for j in range(n_cand):
             tr = rear_nm[j]
             for i in range(m):
                 col = j * m + i
-                v, wf, wr, _, _, _ = step_1(
-                    states[0, col], states[1, col], states[2, col],
-                    sub[3, i], sub[4, i], sub[5, i], sub[6, i],
-                    front_nm, tr, fz_f, fz_r, h, k, c,
+                states[2, col] = rear_wheel_step_1(
+                    sub[0, i] + accel * t, dv, states[2, col],
+                    sub[3, i], sub[4, i], sub[5, i], sub[6, i], tr, fz_r, h, k, c,
                 )  # fmt: skip
-                states[0, col] = v
-                states[1, col] = wf
-                states[2, col] = wr
-    for j in range(rear_nm.shape[0]):
+        t = t + h
+    for j in range(n_cand):
         for i in range(m):
             col = j * m + i
-            v, wr, D = states[0, col], states[2, col], sub[5, i]
+            v = sub[0, i] + accel * t
+            wr, D = states[2, col], sub[5, i]
+            states[0, col] = v
+            states[1, col] = sub[1, i] + accel * t / k.radius_m
             kappa = (wr * k.radius_m - v) / max(abs(v), k.slip_floor_m_s)
             f = mu_and_slope_1(kappa, sub[3, i], sub[4, i], D, sub[6, i], c)[0] * fz_r
             e = abs(f - D * fz_r)

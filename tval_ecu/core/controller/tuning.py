@@ -46,6 +46,7 @@ class TvalTuning:
     max_force_error_n: float = 340.0
     max_rear_slip: float = 0.35
     min_speed_m_s: float = 5.0
+    front_anticipation: float = 0.75
 
     def __post_init__(self) -> None:
         self.validate()
@@ -111,6 +112,11 @@ class TvalTuning:
             raise TuningError(
                 f"{where}: [limits].max_force_error_n = {self.max_force_error_n} must be > 0"
             )
+        if not (math.isfinite(self.front_anticipation) and 0.0 < self.front_anticipation <= 1.0):
+            raise TuningError(
+                f"{where}: [limits].front_anticipation = {self.front_anticipation} "
+                "must be in (0, 1]"
+            )
 
 
 # (table, key in the file, field name, kind)
@@ -135,6 +141,7 @@ _LAYOUT: tuple[tuple[str, str, str, str], ...] = (
     ("limits", "max_force_error_n", "max_force_error_n", "float"),
     ("limits", "max_rear_slip", "max_rear_slip", "float"),
     ("limits", "min_speed_m_s", "min_speed_m_s", "float"),
+    ("limits", "front_anticipation", "front_anticipation", "float"),
 )
 
 

@@ -273,8 +273,7 @@ def tval_step(
         weights,
         model,
         _clip(state.rear_nm, *limits),
-        state.front_nm,
-        fz_front_n,
+        accel_request_m_s2,
         fz_rear_n,
         dcee_horizon_s(tuning, float(mean_state[0]), dt_s),
         dt_s,
@@ -330,7 +329,10 @@ def tval_step(
         # driver's demand, and the front torque that gives it. With feedback, the rear
         # force is also bounded by the estimated present one plus this cycle's torque
         # change: a rear wheel that spins (a belief whose D is still too high) gives
-        # less than the belief says, and the front must not brake against the rest.
+        # less than the belief says, and the front must not brake against the rest;
+        # and of the change from the present force the front answers only the share
+        # front_anticipation (docs/controller.md): at the peak being learnt a torque
+        # step may or may not move the force.
         balance_n = (rear_nm - f_rr * r * fz_rear_n - inertia_nm) / r
         f_rear = float(capped_force_n(weights, d_row, fz_rear_n, balance_n))
         # Past the peak of the mean curve (a falling friction), a cut does not lower the
@@ -347,6 +349,9 @@ def tval_step(
                 f_rear = max(f_rear, present_n + min(change_n, 0.0))
                 if rear_slip < -PAST_PEAK_MIN_SLIP and f_rear > present_n and past_peak():
                     f_rear = present_n
+            # The front answers a share of the change from the present force (tuning).
+            if tuning.front_anticipation < 1.0:
+                f_rear = present_n + tuning.front_anticipation * (f_rear - present_n)
         f_front = force_ref - f_rear
         return f_rear, f_front, r * f_front + f_rr * r * fz_front_n + inertia_nm
 

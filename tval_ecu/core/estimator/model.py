@@ -50,7 +50,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core import jit
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_2
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_1, mu_and_slope_2
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -304,6 +304,59 @@ def step_1(
         d_drag, h, R, m, iw, c,
     )  # fmt: skip
     return v + dv, wf + dwf, wr + dwr, mu_f, mu_r, f_v
+
+
+@jit.inline
+def rear_wheel_step_1(
+    v: float,
+    dv: float,
+    wr: float,
+    B: float,
+    C: float,
+    D: float,
+    E: float,
+    torque_rear_nm: float,
+    fz_r: float,
+    h: float,
+    k: StepConstants,
+    c: jit.Real,
+) -> float:
+    r"""One linearly implicit step of the rear wheel alone, the body's speed prescribed.
+
+    The wheel equation of the module docstring with the body going from v to
+    :math:`v + \Delta v` over the step (the DCEE's rollouts,
+    :mod:`tval_ecu.core.controller.dcee`): with :math:`f(\omega, v) = (u_r - R \mu(\kappa)
+    F_{z,r} - f_{rr} R F_{z,r}) / I_w`, linearised at the step's start,
+
+    .. math::
+
+        \Delta\omega = \frac{h f - (h R F_{z,r} / I_w)\, s\, (\partial\kappa/\partial v)
+        \,\Delta v}{1 + (h R F_{z,r} / I_w)\, s\, R / \max(|v|, v_{min})}
+
+    with the slope s the tangent's stable part :math:`\max(\mu', 0)`, or the chord
+    :math:`\max(s, \mu/\kappa)` where the step unloads the wheel (the same rule as
+    :func:`step_1`, of which this is the rear row with the body row replaced by the
+    prescribed :math:`\Delta v`). Returns the new :math:`\omega_r`.
+    """
+    R, iw = k.radius_m, k.inertia_kg_m2
+    floor = k.slip_floor_m_s
+    av = abs(v)
+    inv_den = c.one / max(av, floor)
+    kappa = (wr * R - v) * inv_den
+    mu, slope = mu_and_slope_1(kappa, B, C, D, E, c)
+    hf = h * (torque_rear_nm - R * mu * fz_r - k.rolling * R * fz_r) / iw
+    # d kappa / d v: -omega R / v^2 above the floor, -1 / floor below it.
+    dk_dv = -wr * R * inv_den * inv_den if av > floor else -inv_den
+    g = h * R * fz_r / iw
+    slope = max(slope, c.zero)
+    dw = (hf - g * slope * dk_dv * dv) / (c.one + g * slope * R * inv_den)
+    # Unloaded (|slip| falling or crossing zero): the chord from the origin.
+    small = abs(kappa) < k.small_slip
+    new_num = (wr + dw) * R - v - dv
+    if new_num * kappa < kappa * kappa * max(abs(v + dv), floor):
+        slope = max(slope, B * C * D if small else mu / kappa)
+        dw = (hf - g * slope * dk_dv * dv) / (c.one + g * slope * R * inv_den)
+    return wr + dw
 
 
 @jit.kernel
