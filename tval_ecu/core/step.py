@@ -188,8 +188,9 @@ def frozen_check(
         omega = ws.message.omega_rad_s
         moving = max(abs(w) for w in omega) * radius_m > FROZEN_MIN_SPEED_M_S
         same = moving and omega == check.last
-        repeats = check.repeats + 1 if same else 0
-        changes = 0 if same else check.changes + 1
+        # (both counts capped where they stop mattering, so the state stays bounded)
+        repeats = min(check.repeats + 1, FROZEN_REPEATS) if same else 0
+        changes = 0 if same else min(check.changes + 1, FROZEN_RECOVER_FRAMES)
         frozen = repeats >= FROZEN_REPEATS if not check.frozen else changes < FROZEN_RECOVER_FRAMES
         check = FrozenCheck(omega, repeats, changes, frozen)
     if check.frozen:
