@@ -497,7 +497,7 @@ def test_energy_switch_waits_for_d_to_settle_for_at_most_max_dwell():
         state = TvalState(count=n, energy_on=True)
         for k, peak in enumerate(peaks, start=1):
             decision, state = step(x, w, state, peak=peak)
-            state = dataclasses.replace(state, rear_nm=0.0, front_nm=0.0)
+            state = dataclasses.replace(state, rear_nm=0.0)
             if not decision.req_energy:
                 return k
         raise AssertionError("never released")

@@ -512,7 +512,7 @@ def _controller(
     if road_changed:
         # The belief the TVAL action was built on is gone: drop the action (at the
         # motor's rate) and start the DCEE again from the driver's torques.
-        tval_state = TvalState(rear_nm=target[2], front_nm=target[0])
+        tval_state = TvalState(rear_nm=target[2])
     fz_f, fz_r = pf.model.wheel_loads_n(est.accel_m_s2)
     return tval_step(
         pf.particles,

@@ -117,8 +117,6 @@ class TvalState:
 
     rear_nm: float = 0.0
     """u_{k-1,d}: the DCEE wheel torque chosen last cycle (per rear wheel)."""
-    front_nm: float = 0.0
-    """u_{k-1,a}: the reactive wheel torque of last cycle (per front wheel)."""
     count: int = 0
     """f_k, the request counter, in [0, Delta_P]."""
     energy_on: bool = False
@@ -437,7 +435,6 @@ def tval_step(
     )
     return decision, TvalState(
         rear_nm=rear,
-        front_nm=front,
         count=count,
         energy_on=energy,
         dwell_count=dwell if energy else 0,
