@@ -138,6 +138,27 @@ def test_float32_rollouts_choose_what_float64_rollouts_choose(speed, rear_prev):
     assert fast.s2_now_n2 == exact.s2_now_n2
 
 
+def test_dcee_rollouts_follow_the_requested_acceleration_and_a_bad_one_counts_as_zero():
+    """The rollouts move the body at the driver's request (what the reactive front makes
+    it do): the predicted speed is v + a_ref H; a request that is not finite is taken as
+    0 rather than spoiling every rollout."""
+    x, w = belief(d=0.5)
+    horizon = 0.066
+
+    def with_accel(a_ref):
+        return dcee_action(
+            x, w, MODEL, 200.0, a_ref, FZ_R, horizon, DT, TUNING.increments_nm, LIMITS,
+            MAX_STEP, 0.5, 1000, TUNING.dcee_substeps, TUNING.horizon_steps,
+        )  # fmt: skip
+
+    speed = float(w @ x[0])
+    assert with_accel(1.5).speed_m_s == pytest.approx(speed + 1.5 * horizon, abs=1e-4)
+    assert with_accel(0.0).speed_m_s == pytest.approx(speed, abs=1e-4)
+    bad, zero = with_accel(math.nan), with_accel(0.0)
+    assert bad.increment_nm == zero.increment_nm
+    np.testing.assert_array_equal(bad.costs_n, zero.costs_n)
+
+
 def test_dcee_tie_keeps_the_torque_and_limits_hold():
     x, w = belief(d=0.5)
     # Every candidate the same after clipping at the drive limit: the first (0) wins.
