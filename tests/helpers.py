@@ -17,6 +17,12 @@ DB = load_database()
 P = 10_000_000
 
 
+def wheel_omega(k: int) -> float:
+    """A wheel speed near 20 rad/s that moves by a few resolution steps from cycle to
+    cycle, as a real sensor's noise makes it (the ECU flags exact repeats as frozen)."""
+    return 20.0 + 0.05 * ((7 * k) % 5 - 2)
+
+
 def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
     """Send the ECU's inputs of cycle ``k`` (wheels at 20 rad/s, GNSS 6.6 m/s, a 0.5 m/s^2
     request, rain)."""
@@ -33,9 +39,7 @@ def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
             )
         )
 
-    # A few resolution steps of noise from frame to frame, as a real sensor has (exact
-    # repeats of all four values are flagged as frozen by the ECU).
-    omega = 20.0 + 0.05 * ((7 * k) % 5 - 2)
+    omega = wheel_omega(k)
     tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((omega, omega, omega, omega))))
     tx("DRIVER_DEMAND", frames.driver_demand_signals(DriverDemand(0.5, True, False, True, 12.0)))
     if k % 10 == 0:

@@ -4,6 +4,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from tests.helpers import wheel_omega
 from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.core.controller.tval import TvalState
 from tval_ecu.core.messages import (
@@ -44,9 +45,7 @@ OK = RxStatus.OK
 def inputs(
     k, accel=1.0, wheels=OK, gnss=OK, driver=OK, accel_valid=True, speed_valid=True, fresh=False
 ):
-    # The wheel speeds move by a few resolution steps from frame to frame, as a real
-    # sensor's noise makes them (the frozen-value check would flag exact repeats).
-    omega = 20.0 + 0.05 * ((7 * k) % 5 - 2)
+    omega = wheel_omega(k)
     return EcuInputs(
         t_ns=k * P,
         wheel_speeds=Received(WheelSpeeds((omega, omega, omega, omega)), wheels, fresh),

@@ -226,7 +226,9 @@ def dcee_action(
     # implicit steps (stable, and exact at the wheel's equilibrium).
     rest = horizon_s - period_s
     long_steps = horizon_steps if rest > 0.0 and horizon_steps > 0 else 0
-    states = np.empty((3, k * m), dtype=real)
+    # The rear wheel per candidate; the body and the front wheel do not depend on it.
+    wheel_r = np.empty(k * m, dtype=real)
+    speed_h, wheel_f = np.empty(m, dtype=real), np.empty(m, dtype=real)
     force, err = np.empty(k * m, dtype=real), np.empty(k * m, dtype=real)
     _rollouts_kernel(
         sub,
@@ -240,7 +242,9 @@ def dcee_action(
         real(_BLOWUP_COST),
         model.step_constants(np.dtype(real)),
         jit.real_of(np.dtype(real)),
-        states,
+        wheel_r,
+        speed_h,
+        wheel_f,
         force,
         err,
     )
@@ -248,7 +252,7 @@ def dcee_action(
     summary = np.empty(4)
     best = int(
         _choose_kernel(
-            states, force, err, w, d, float(fz_rear_n),
+            wheel_r, speed_h, wheel_f, force, err, w, d, float(fz_rear_n),
             0.5 * wheel_variance_rad2_s2, costs, summary,
         )
     )  # fmt: skip
@@ -270,7 +274,9 @@ def dcee_action(
 
 @jit.kernel
 def _choose_kernel(
-    states: FloatArray,
+    wheel_r: FloatArray,
+    speed_h: FloatArray,
+    wheel_f: FloatArray,
     force: FloatArray,
     err: FloatArray,
     w: FloatArray,
@@ -302,14 +308,14 @@ def _choose_kernel(
     s2_now = _weighted_var(d, w, 1.0) * fz_r * fz_r
     mean_f = mean_r = 0.0
     for i in range(m):
-        mean_f += w[i] * np.float64(states[1, base + i])
-        mean_r += w[i] * np.float64(states[2, base + i])
+        mean_f += w[i] * np.float64(wheel_f[i])
+        mean_r += w[i] * np.float64(wheel_r[base + i])
     # Log-likelihood of the predicted observation, its maximum, and the reweighting.
     top = -np.inf
     ll = np.empty(m)
     for i in range(m):
-        df = np.float64(states[1, base + i]) - mean_f
-        dr = np.float64(states[2, base + i]) - mean_r
+        df = np.float64(wheel_f[i]) - mean_f
+        dr = np.float64(wheel_r[base + i]) - mean_r
         value = -(df * df + dr * dr) / (2.0 * r_axle)
         ll[i] = value if math.isfinite(value) else -np.inf
         top = max(top, ll[i])
@@ -325,7 +331,7 @@ def _choose_kernel(
         s2_pred = s2_now
     kept = force_sum = speed_sum = 0.0
     for i in range(m):
-        f, v = np.float64(force[base + i]), np.float64(states[0, base + i])
+        f, v = np.float64(force[base + i]), np.float64(speed_h[i])
         if math.isfinite(f) and math.isfinite(v):
             kept += w[i]
             force_sum += w[i] * f
@@ -365,17 +371,19 @@ def _rollouts_kernel(
     blowup: float,
     k: StepConstants,
     c: jit.Real,
-    states: FloatArray,
+    wheel_r: FloatArray,
+    speed_h: FloatArray,
+    wheel_f: FloatArray,
     force: FloatArray,
     err: FloatArray,
 ) -> None:
     r"""Every candidate's rollout of the subsample, and its rear force and cost term.
 
-    Candidate j's copy of particle i is column :math:`j m + i` of ``states`` (v,
-    :math:`\omega_f`, :math:`\omega_r`; the parameters are read from ``sub``, not
-    copied). The body follows the prescribed acceleration ``accel``,
-    :math:`v(t) = v_0 + a t`, and the front wheel keeps its slip speed,
-    :math:`\omega_f(t) = \omega_{f,0} + a t / R`; the rear wheel takes ``fine_steps``
+    Candidate j's rear wheel of particle i is ``wheel_r[j m + i]`` (the parameters are
+    read from ``sub``, not copied). The body follows the prescribed acceleration
+    ``accel``, :math:`v(t) = v_0 + a t`, and the front wheel keeps its slip speed,
+    :math:`\omega_f(t) = \omega_{f,0} + a t / R`, the same for every candidate: at the
+    horizon they are ``speed_h[i]`` and ``wheel_f[i]``. The rear wheel takes ``fine_steps``
     steps of ``h_fine`` and ``long_steps`` of ``h_long``
     (:func:`~tval_ecu.core.estimator.model.rear_wheel_step_1`). At the horizon: the rear
     force per wheel :math:`F_r = \mu(\kappa_r) F_{z,r}` and the cost term
@@ -386,7 +394,7 @@ def _rollouts_kernel(
     n_cand = rear_nm.shape[0]
     for j in range(n_cand):
         for i in range(m):
-            states[2, j * m + i] = sub[2, i]
+            wheel_r[j * m + i] = sub[2, i]
     t = c.zero
     for s in range(fine_steps + long_steps):
         h = h_fine if s < fine_steps else h_long
@@ -395,18 +403,18 @@ def _rollouts_kernel(
             tr = rear_nm[j]
             for i in range(m):
                 col = j * m + i
-                states[2, col] = rear_wheel_step_1(
-                    sub[0, i] + accel * t, dv, states[2, col],
+                wheel_r[col] = rear_wheel_step_1(
+                    sub[0, i] + accel * t, dv, wheel_r[col],
                     sub[3, i], sub[4, i], sub[5, i], sub[6, i], tr, fz_r, h, k, c,
                 )  # fmt: skip
         t = t + h
+    for i in range(m):
+        speed_h[i] = sub[0, i] + accel * t
+        wheel_f[i] = sub[1, i] + accel * t / k.radius_m
     for j in range(n_cand):
         for i in range(m):
             col = j * m + i
-            v = sub[0, i] + accel * t
-            wr, D = states[2, col], sub[5, i]
-            states[0, col] = v
-            states[1, col] = sub[1, i] + accel * t / k.radius_m
+            v, wr, D = speed_h[i], wheel_r[col], sub[5, i]
             kappa = (wr * k.radius_m - v) / max(abs(v), k.slip_floor_m_s)
             f = mu_and_slope_1(kappa, sub[3, i], sub[4, i], D, sub[6, i], c)[0] * fz_r
             e = abs(f - D * fz_r)

@@ -68,46 +68,25 @@ class TvalTuning:
             raise TuningError(
                 f"{where}: [dcee].horizon_steps = {self.horizon_steps} must be in 0..50"
             )
-        if not (math.isfinite(self.horizon_s_per_m_s) and 0.0 <= self.horizon_s_per_m_s <= 0.1):
-            raise TuningError(
-                f"{where}: [dcee].horizon_s_per_m_s = {self.horizon_s_per_m_s} must be in [0, 0.1]"
-            )
-        if not (math.isfinite(self.horizon_max_s) and 0.001 <= self.horizon_max_s <= 1.0):
-            raise TuningError(
-                f"{where}: [dcee].horizon_max_s = {self.horizon_max_s} must be in [0.001, 1]"
-            )
+        _check_in(where, "[dcee].horizon_s_per_m_s", self.horizon_s_per_m_s, 0.0, 0.1)
+        _check_in(where, "[dcee].horizon_max_s", self.horizon_max_s, 0.001, 1.0)
         if not (1.0 <= self.k_s1 < self.k_s2 and math.isfinite(self.k_s2)):
             raise TuningError(
                 f"{where}: [energy] needs 1 <= k_s1 < k_s2 < inf, got k_s1 = {self.k_s1}, "
                 f"k_s2 = {self.k_s2}"
             )
-        if not (math.isfinite(self.release_s) and 0.0 <= self.release_s <= 60.0):
-            raise TuningError(f"{where}: [energy].release_s = {self.release_s} must be in [0, 60]")
-        if not (math.isfinite(self.settle_window_s) and 0.001 <= self.settle_window_s <= 10.0):
-            raise TuningError(
-                f"{where}: [energy].settle_window_s = {self.settle_window_s} must be in [0.001, 10]"
-            )
-        if not (math.isfinite(self.settle_tol) and 0.0 <= self.settle_tol <= 1.0):
-            raise TuningError(f"{where}: [energy].settle_tol = {self.settle_tol} must be in [0, 1]")
-        if not (math.isfinite(self.max_dwell_s) and 0.0 <= self.max_dwell_s <= 60.0):
-            raise TuningError(
-                f"{where}: [energy].max_dwell_s = {self.max_dwell_s} must be in [0, 60]"
-            )
+        _check_in(where, "[energy].release_s", self.release_s, 0.0, 60.0)
+        _check_in(where, "[energy].settle_window_s", self.settle_window_s, 0.001, 10.0)
+        _check_in(where, "[energy].settle_tol", self.settle_tol, 0.0, 1.0)
+        _check_in(where, "[energy].max_dwell_s", self.max_dwell_s, 0.0, 60.0)
         if not (math.isfinite(self.delta_p_s) and 0.0 < self.delta_p_s <= 60.0):
             raise TuningError(f"{where}: [blend].delta_p_s = {self.delta_p_s} must be in (0, 60]")
-        if not 2.0 <= self.pacejka_n <= 8.0:
-            raise TuningError(f"{where}: [stability].n = {self.pacejka_n} must be in [2, 8]")
+        _check_in(where, "[stability].n", self.pacejka_n, 2.0, 8.0)
         for key, value in (("c1", self.c1_per_rad), ("c2", self.c2), ("fz0_n", self.fz0_n)):
             if not (math.isfinite(value) and value > 0.0):
                 raise TuningError(f"{where}: [stability].{key} = {value} must be > 0")
-        if not (math.isfinite(self.max_rear_slip) and 0.05 <= self.max_rear_slip <= 2.0):
-            raise TuningError(
-                f"{where}: [limits].max_rear_slip = {self.max_rear_slip} must be in [0.05, 2]"
-            )
-        if not (math.isfinite(self.min_speed_m_s) and 0.0 <= self.min_speed_m_s <= 50.0):
-            raise TuningError(
-                f"{where}: [limits].min_speed_m_s = {self.min_speed_m_s} must be in [0, 50]"
-            )
+        _check_in(where, "[limits].max_rear_slip", self.max_rear_slip, 0.05, 2.0)
+        _check_in(where, "[limits].min_speed_m_s", self.min_speed_m_s, 0.0, 50.0)
         if not (math.isfinite(self.max_force_error_n) and self.max_force_error_n > 0.0):
             raise TuningError(
                 f"{where}: [limits].max_force_error_n = {self.max_force_error_n} must be > 0"
@@ -117,6 +96,12 @@ class TvalTuning:
                 f"{where}: [limits].front_anticipation = {self.front_anticipation} "
                 "must be in (0, 1]"
             )
+
+
+def _check_in(where: str, key: str, value: float, lo: float, hi: float) -> None:
+    """Raise :class:`TuningError` naming ``key`` unless ``lo <= value <= hi``."""
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise TuningError(f"{where}: {key} = {value} must be in [{lo:g}, {hi:g}]")
 
 
 # (table, key in the file, field name, kind)

@@ -157,22 +157,24 @@ class TvalDecision:
     dcee: DceeResult
 
 
+def _cycles(seconds: float, period_ns: int, at_least: int = 1) -> int:
+    """A tuning duration in ECU cycles, rounded, at least ``at_least``."""
+    return max(at_least, round(seconds * 1e9 / period_ns))
+
+
 def delta_p_steps(tuning: TvalTuning, period_ns: int) -> int:
     """Delta_P in cycles (at least one)."""
-    return max(1, round(tuning.delta_p_s * 1e9 / period_ns))
+    return _cycles(tuning.delta_p_s, period_ns)
 
 
 def release_steps(tuning: TvalTuning, period_ns: int) -> int:
     """The minimum dwell at w1 = 1 before the energy switch may release, in cycles."""
-    return max(1, round(tuning.release_s * 1e9 / period_ns))
+    return _cycles(tuning.release_s, period_ns)
 
 
 def settle_steps(tuning: TvalTuning, period_ns: int) -> tuple[int, int]:
     """The settling window and the longest wait for D to settle at w1 = 1, in cycles."""
-    return (
-        max(1, round(tuning.settle_window_s * 1e9 / period_ns)),
-        round(tuning.max_dwell_s * 1e9 / period_ns),
-    )
+    return _cycles(tuning.settle_window_s, period_ns), _cycles(tuning.max_dwell_s, period_ns, 0)
 
 
 def settling(
