@@ -22,11 +22,12 @@ from tval_ecu.core.estimator.smc import (
     LOG_WEIGHT_FLOOR,
     _systematic_indices,
     add_log_likelihood,
+    gather_columns,
     kernel_bandwidth,
     regularization_factor,
     shift_and_normalise,
+    subsample_cov,
     systematic_resample,
-    weighted_mean_cov,
 )
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.core.tyre import mu_and_slope, peak, slip_ratio
@@ -105,6 +106,42 @@ def test_effective_sample_size_and_max_shifted_weights():
     assert _weights_of(np.array([np.nan, -np.inf]))[2] == -np.inf
 
 
+def _weighted_mean_cov(x, w):
+    return x @ w, np.cov(x, aweights=w, bias=True)
+
+
+@pytest.mark.parametrize("n", [500, 10_000])
+def test_the_kernels_covariance_from_a_systematic_subsample_of_the_resampled_cloud(n):
+    """filter step 4: Sigma about the weighted mean from every s-th resampled particle.
+
+    Up to 1,000 particles the subsample is the whole resampled cloud (exact, by numpy's
+    covariance about the given centre); at 10,000 every tenth copy, whose covariance is
+    within a few standard errors (sqrt(2 / 1,000) = 4.5 % on a variance) of the weighted
+    cloud's, on a skewed 7-D cloud with correlated rows.
+    """
+    rng = np.random.default_rng(11)
+    a = rng.standard_normal((7, 7))
+    x = a @ rng.standard_normal((7, n)) + np.arange(7.0)[:, None] * 10
+    w = np.exp(0.8 * rng.standard_normal(n) + 0.3 * x[0] / x[0].std())
+    w /= w.sum()
+    mean, cov = _weighted_mean_cov(x, w)
+    resampled = np.empty_like(x)
+    gather_columns(x, systematic_resample(w, rng), resampled)
+    sub = subsample_cov(resampled, mean, 1_000)
+    assert sub.shape == (7, 7)
+    np.testing.assert_array_equal(sub, sub.T)
+    if n <= 1_000:
+        d = resampled - mean[:, None]
+        np.testing.assert_allclose(sub, d @ d.T / n, rtol=1e-12)
+    sd = np.sqrt(np.diag(cov))
+    corr_error = (sub - cov) / np.outer(sd, sd)
+    tolerance = 4 * math.sqrt(2 / min(n, 1_000))
+    assert np.max(np.abs(corr_error)) < tolerance
+    # A cloud of copies of one particle has no spread about its own mean.
+    one = np.repeat(x[:, :1], n, axis=1)
+    np.testing.assert_array_equal(subsample_cov(one, x[:, 0], 1_000), np.zeros((7, 7)))
+
+
 def test_regularization_keeps_the_mean_and_inflates_the_covariance_by_the_kernel():
     rng = np.random.default_rng(4)
     n, dims = 40_000, 7
@@ -112,18 +149,18 @@ def test_regularization_keeps_the_mean_and_inflates_the_covariance_by_the_kernel
     sigma = a @ a.T / dims + np.eye(dims)
     x = np.linalg.cholesky(sigma) @ rng.standard_normal((dims, n)) + np.arange(dims)[:, None]
     w = np.full(n, 1.0 / n)
-    mean, cov = weighted_mean_cov(x, w)
+    mean, cov = _weighted_mean_cov(x, w)
     h = kernel_bandwidth(n, dims)
     assert h == pytest.approx((4 / 9) ** (1 / 11) * n ** (-1 / 11))
     chol = regularization_factor(cov, np.zeros(dims), h)
     jittered = x + chol @ rng.standard_normal((dims, n))
-    mean_j, cov_j = weighted_mean_cov(jittered, w)
+    mean_j, cov_j = _weighted_mean_cov(jittered, w)
     sd = np.sqrt(np.diag(cov))
     assert np.all(np.abs(mean_j - mean) < 4 * sd * h / math.sqrt(n) + 1e-12)
     np.testing.assert_allclose(cov_j, (1 + h * h) * cov, atol=0.03 * np.max(np.diag(cov)))
     # A collapsed dimension still factorises (the floor), instead of raising.
     x[3] = 2.5
-    _, cov = weighted_mean_cov(x, w)
+    _, cov = _weighted_mean_cov(x, w)
     regularization_factor(cov, np.full(dims, 1e-3), h)
     # The compiled factor is numpy's; a matrix that does not factorise (not finite)
     # gives the floor alone.

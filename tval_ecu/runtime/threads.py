@@ -8,8 +8,9 @@ bytes with one BLAS thread and with two (``OPENBLAS_NUM_THREADS``), so a trace r
 on a 2-core machine would not replay on a 4-core one. On one thread the sums no longer
 depend on the core count (they still depend on the BLAS build and the kernel it picks
 for the CPU). The cycle is budgeted for one core anyway, and a BLAS call no longer wakes
-a second one: the filter's weighted covariance at 10,000 particles, which BLAS splits
-too (with the same result), took 113-118 us on one thread against 141-163 us on two.
+a second one: the filter's weighted covariance at 10,000 particles (as it was computed
+then, over the whole cloud), which BLAS splits too (with the same result), took
+113-118 us on one thread against 141-163 us on two.
 
 :func:`single_threaded_blas` sets this once per process, with ``threadpoolctl``, which
 finds the BLAS libraries loaded and calls their own thread setting.

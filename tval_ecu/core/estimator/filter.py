@@ -17,7 +17,9 @@ Augmented state per particle (paper eq. abssystdyn):
    broken sensor) is left out and counted. Log-weights are accumulated with a max shift.
 4. **Resample-move** when :math:`N_{eff} < K_o N`: systematic resampling, then each copy
    is jittered with the Gaussian kernel :math:`h_{opt} L \varepsilon`,
-   :math:`L L^T = \Sigma` (weighted covariance before resampling), around a centre
+   :math:`L L^T = \Sigma` (the weighted cloud's covariance, estimated about its
+   weighted mean from a systematic subsample of ``COV_SAMPLE_SIZE`` resampled
+   particles: :func:`~.smc.subsample_cov`), around a centre
    of the parameters shrunk towards their weighted mean :math:`\bar\Theta`,
    :math:`\Theta^* = a \Theta^i + (1 - a) \bar\Theta + (h_{opt} L \varepsilon)_\Theta`
    (the states are jittered without shrinkage: they move with the car and have their
@@ -35,13 +37,11 @@ Augmented state per particle (paper eq. abssystdyn):
    of the step that resampled: the same operation on the same cloud with the same
    target, so the filter's sequence of computations is unchanged, but a resampling
    cycle's cost (the covariance, the resampling, the move's draws and test) is split
-   over two cycles (docs/performance.md). The resampled cloud before its move is an
-   equally weighted sample of the same posterior, so the estimates of the resampling
-   cycle are taken from it.
-5. **Estimates** (paper eq. exp): weighted means and variances of :math:`\chi`, the
-   friction each axle used over the cycle (weighted before any resampling), D's mean
-   and standard deviation, and the maximum rear tyre force :math:`D F_{z,r}` per wheel
-   with its variance :math:`S^2_k`.
+   over two cycles (docs/performance.md).
+5. **Estimates** (paper eq. exp), from the weighted cloud before any resampling (the
+   resampling only adds noise to them): weighted means and variances of :math:`\chi`,
+   the friction each axle used over the cycle, D's mean and standard deviation, and the
+   maximum rear tyre force :math:`D F_{z,r}` per wheel with its variance :math:`S^2_k`.
 
 Robustness: a non-finite measurement is left out; particles whose prediction is not
 finite get zero weight; if every fresh measurement has been gated out for
@@ -66,8 +66,8 @@ from tval_ecu.core.estimator.smc import (
     kernel_bandwidth,
     regularization_factor,
     shift_and_normalise,
+    subsample_cov,
     systematic_resample,
-    weighted_mean_cov,
     weighted_mean_var,
 )
 from tval_ecu.core.noise import standard_exponential, standard_normal
@@ -89,6 +89,9 @@ _BOX = np.array(list(PRIOR_BOX.values()))  # (7, 2): low, high per dimension
 _FINITE_LOW, _FINITE_HIGH = np.full(N_STATES, -np.inf), np.full(N_STATES, np.inf)
 _MOVE_LOW = np.concatenate([_FINITE_LOW, _BOX[PARAM_ROWS, 0]])
 _MOVE_HIGH = np.concatenate([_FINITE_HIGH, _BOX[PARAM_ROWS, 1]])
+#: Particles of the resampled cloud whose covariance shapes the kernel (step 4,
+#: :func:`~.smc.subsample_cov`).
+COV_SAMPLE_SIZE = 1_000
 #: Row and column indices of the (7, 7) kernel factor's lower triangle, row by row.
 _TRIL = np.tril_indices(N_DIMS)
 
@@ -388,24 +391,25 @@ class ParticleFilter:
         mu_front = float(pred.mu_front @ weights)
         mu_rear = float(pred.mu_rear @ weights)
         self._accel_m_s2 = float(pred.accel_m_s2 @ weights)
+        # The estimates from the weighted cloud, before any resampling (step 5).
+        mean, cov_diag = weighted_mean_var(x, weights)
         resampled = False
         if not reinit and ess < p.resample_threshold * n:
-            mean_before, cov = weighted_mean_cov(x, weights, self._scratch)
             idx = systematic_resample(weights, self.rng)
             # The resampled cloud becomes the particles; the old array is the next
             # scratch. Its move waits for the next step (module docstring).
             gather_columns(x, idx, self._scratch)
             self.particles, self._scratch = self._scratch, self.particles
             x = self.particles
+            cov = subsample_cov(x, mean, COV_SAMPLE_SIZE)
             self._pending = _PendingMove(
                 ll[idx], target, regularization_factor(cov, self._floor_sd, self.bandwidth),
-                mean_before,
+                mean,
             )  # fmt: skip
             self._reset_weights()
             c.resamples += 1
             resampled = True
 
-        mean, cov_diag = weighted_mean_var(x, weights)
         d_mean, d_var = float(mean[D_ROW]), float(cov_diag[D_ROW])
         return Estimate(
             mean=mean,

@@ -200,28 +200,29 @@ def kernel_bandwidth(n_particles: int, n_dims: int) -> float:
     return float(a * n_particles ** (-1.0 / (n_dims + 4)))
 
 
-def weighted_mean_cov(
-    particles: FloatArray, weights: FloatArray, scratch: FloatArray | None = None
-) -> tuple[FloatArray, FloatArray]:
-    r"""Weighted mean and covariance of an (n, N) cloud.
+def subsample_cov(resampled: FloatArray, centre: FloatArray, sample_size: int) -> FloatArray:
+    r"""Covariance of a resampled (equally weighted) cloud about a given centre, from a subsample.
 
     .. math::
 
-        \bar x = \sum_i W^i x^i, \qquad
-        \Sigma = \sum_i W^i (x^i - \bar x)(x^i - \bar x)^T
-               = \sum_i W^i x^i (x^i)^T - \bar x \bar x^T
+        \Sigma \approx \frac{1}{m} \sum_{k=0}^{m-1} (x^{ks} - c)(x^{ks} - c)^T,
+        \qquad s = \max(1, \lfloor N / \text{sample\_size} \rfloor), \quad
+        m = \lceil N / s \rceil
 
-    from the raw second moments (one weighted copy, into ``scratch`` where given, an
-    (n, N) float64 buffer, and one matrix product; three times faster than centring
-    first). The cancellation costs about :math:`10^{-14} \bar x^2` of absolute accuracy
-    (1e-11 for a speed of 30 m/s), far below the filter's variances; the regularization
-    adds a variance floor anyway.
+    ``resampled`` is an (n, N) cloud just out of :func:`systematic_resample` and
+    :func:`gather_columns`, whose columns are its parents' copies in the parents' order,
+    so every s-th column is a systematic resample of m points of the same weighted
+    cloud: a stratified sample of the posterior, not a block of neighbours. ``centre``
+    is the weighted cloud's mean (exact, so no degree of freedom is lost: the divisor is
+    m). With m = 1,000 the variances have a relative standard error of
+    :math:`\sqrt{2/m}` = 4.5 % (2.2 % on a kernel width); at 10,000 particles it took
+    19 us here, the full weighted covariance 81 us (alone, median of 2,000 calls).
     """
-    mean = particles @ weights
-    weighted = np.multiply(particles, weights, out=scratch)
-    cov: FloatArray = weighted @ particles.T
-    cov -= np.outer(mean, mean)
-    return mean, cov
+    stride = max(1, resampled.shape[1] // sample_size)
+    centred = resampled[:, ::stride] - centre[:, None]
+    cov: FloatArray = centred @ centred.T
+    cov /= centred.shape[1]
+    return cov
 
 
 def weighted_mean_var(particles: FloatArray, weights: FloatArray) -> tuple[FloatArray, FloatArray]:
