@@ -436,6 +436,31 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
     )
 
 
+def test_past_peak_judges_the_beliefs_mean_slope_not_its_mean_parameters_curve():
+    """The reactive front's past-the-peak rule (above) asks whether the belief's mean
+    curve falls at the measured slip. A belief spread over E: 30 % sharp curves (E = -8,
+    past their peak at a slip of 0.14) and 70 % rising ones (E = 1). Their mean slope
+    there is positive, while the curve of the mean parameters (E = -1.7, its peak at
+    0.12) falls: on eudc-mixed (seed 4 at 30.77 s) that curve made the front brake for a
+    rear force that was not there (0.80 m/s^2)."""
+    from tval_ecu.core.controller.tval import past_peak
+    from tval_ecu.core.tyre import mu_and_slope
+
+    slip = 0.14
+    x, w = belief(d=0.5, n=400, speed=10.0)
+    for share_sharp, expected in ((0.3, False), (0.9, True), (0.0, False), (1.0, True)):
+        x[6] = np.where(np.arange(400) < round(400 * share_sharp), -8.0, 1.0)
+        mean_slope = float(w @ mu_and_slope(slip, x[3], x[4], x[5], x[6])[1])
+        assert (mean_slope < 0.0) == expected
+        assert past_peak(slip, x, w) == expected
+        assert past_peak(-slip, x, w) == expected  # braking: the same curve, mirrored
+    # The mean parameters' curve of the 30 % belief falls there.
+    x[6] = np.where(np.arange(400) < 120, -8.0, 1.0)
+    e_mean = float(w @ x[6])
+    assert float(mu_and_slope(slip, 10.0, 1.5, 0.5, e_mean)[1]) < 0.0
+    assert not past_peak(slip, x, w)
+
+
 def test_reactive_front_answers_the_share_front_anticipation_of_a_rear_step():
     """Exploring, the rear wheel is at the peak being learnt, where a torque step may or
     may not move its force. The front answers the share ``front_anticipation`` of the

@@ -12,7 +12,7 @@ import pytest
 
 from tval_ecu.core import jit
 from tval_ecu.core.prior import PRIOR_BOX
-from tval_ecu.core.tyre import mu, mu_and_slope, mu_and_slope_1, mu_particles
+from tval_ecu.core.tyre import mu, mu_and_slope, mu_and_slope_1, mu_and_slope_particles
 
 
 @jit.kernel
@@ -63,16 +63,22 @@ def test_compiled_magic_formula_matches_numpy_over_the_prior_box():
     m_ref, s_ref = mu_and_slope(kappa, B, C, D, E)
     assert np.max(np.abs(m - m_ref)) < 1e-9
     assert np.max(np.abs(s - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
-    np.testing.assert_allclose(mu_particles(kappa, B, C, D, E), m_ref, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(mu_particles(0.08, B, C, D, E), mu(0.08, B, C, D, E), atol=1e-9)
+    m_p, s_p = mu_and_slope_particles(kappa, B, C, D, E)
+    np.testing.assert_allclose(m_p, m_ref, rtol=0, atol=1e-9)
+    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
+    m_p, s_p = mu_and_slope_particles(0.08, B, C, D, E)
+    np.testing.assert_allclose(m_p, mu(0.08, B, C, D, E), atol=1e-9)
+    s_ref = mu_and_slope(0.08, B, C, D, E)[1]
+    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
 
 
 def test_kernels_are_deterministic():
     rng = np.random.default_rng(1)
     args = [rng.uniform(*PRIOR_BOX[k], 1000) for k in ("B", "C", "D", "E")]
     kappa = rng.uniform(-0.5, 0.5, 1000)
-    first = mu_particles(kappa, *args)
-    assert mu_particles(kappa, *args).tobytes() == first.tobytes()
+    first = mu_and_slope_particles(kappa, *args)
+    again = mu_and_slope_particles(kappa, *args)
+    assert again[0].tobytes() == first[0].tobytes() and again[1].tobytes() == first[1].tobytes()
 
 
 _PREDICT_SCRIPT = textwrap.dedent(

@@ -1,9 +1,18 @@
-"""The estimator's prior box over the augmented state (paper Table init).
+r"""The estimator's prior box over the augmented state (paper Table init).
 
 The paper prints E's range as [2.0, -12]; it is read as E in [-12, 2]
-(``../shared/docs/paper-notes.md``). The bench checks its road surfaces against the
-Magic Formula part of this box, because a truth outside it cannot be found by a filter
-whose particles never leave it.
+(``../shared/docs/paper-notes.md``), and its top is cut at Pacejka's bound E <= 1.
+With :math:`\varphi = (1 - E) B \kappa + E \arctan(B \kappa)`, the Magic Formula
+:math:`\mu = D \sin(C \arctan\varphi)` turns back for E > 1: :math:`\varphi` falls
+once :math:`(E - 1)(1 + B^2\kappa^2) > E`, and the force changes sign at a large enough
+slip, which no tyre does. Those curves have a long flat top, so a tyre worked at its
+peak without being driven well past it gives their forces with a much higher D: on a
+wet learning cycle of eudc-mixed (seed 5 at 270 s) the noise-free one-step fit was as
+good for every D from 0.72 to 1.0 (within 0.3 nats; truth 0.70) with E up to 2, and
+11 nats worse for D = 0.90, 40 for D = 1.0, with E <= 1 (``docs/controller.md``,
+"The prior's E"). The bench checks its road surfaces against the Magic Formula part of
+this box, because a truth outside it cannot be found by a filter whose particles never
+leave it.
 """
 
 from __future__ import annotations
@@ -20,7 +29,7 @@ PRIOR_BOX: Final = MappingProxyType(
         "B": (4.0, 21.0),
         "C": (1.3, 1.7),
         "D": (0.2, 1.6),
-        "E": (-12.0, 2.0),
+        "E": (-12.0, 1.0),
     }
 )
 

@@ -89,7 +89,7 @@ from tval_ecu.core.messages import (
     TvalStatus,
     WheelSpeeds,
 )
-from tval_ecu.core.tyre import mu_particles, slip_ratio
+from tval_ecu.core.tyre import mu_and_slope_particles, slip_ratio
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
 NS_PER_S = 1_000_000_000
@@ -259,7 +259,7 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
         pf.particles, pf.weights, model, 0.0, 0.0, fz_r, 0.02, 0.01,
         (0.0, 1.0, -1.0), (-100.0, 100.0), 10.0, 0.5, 16, 2, 1,
     )  # fmt: skip
-    mu_particles(0.1, *pf.particles[3:7])
+    mu_and_slope_particles(0.1, *pf.particles[3:7])
     capped_force_n(pf.weights, pf.particles[5], fz_r, 0.0)
 
 

@@ -150,16 +150,24 @@ def _mu_slope(
 
 @jit.kernel
 def _mu_kernel(
-    kappa: FloatArray, B: FloatArray, C: FloatArray, D: FloatArray, E: FloatArray, out: FloatArray
+    kappa: FloatArray,
+    B: FloatArray,
+    C: FloatArray,
+    D: FloatArray,
+    E: FloatArray,
+    mu_out: FloatArray,
+    slope_out: FloatArray,
 ) -> None:
-    for i in range(out.shape[0]):
-        out[i] = mu_and_slope_1(kappa[i], B[i], C[i], D[i], E[i], jit.F64)[0]
+    for i in range(mu_out.shape[0]):
+        m, s = mu_and_slope_1(kappa[i], B[i], C[i], D[i], E[i], jit.F64)
+        mu_out[i] = m
+        slope_out[i] = s
 
 
-def mu_particles(
+def mu_and_slope_particles(
     kappa: float | FloatArray, B: FloatArray, C: FloatArray, D: FloatArray, E: FloatArray
-) -> FloatArray:
-    """:func:`mu` of one parameter set per particle, compiled (:func:`mu_and_slope_1`).
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`mu_and_slope` of one parameter set per particle, compiled (:func:`mu_and_slope_1`).
 
     Parameters
     ----------
@@ -170,8 +178,8 @@ def mu_particles(
 
     Returns
     -------
-    numpy.ndarray
-        (N,) mu (-).
+    tuple of numpy.ndarray
+        (N,) mu (-) and (N,) d mu / d kappa (-).
     """
     n = B.shape[0]
 
@@ -180,9 +188,9 @@ def mu_particles(
             return np.ascontiguousarray(a)
         return np.ascontiguousarray(np.broadcast_to(np.asarray(a, dtype=np.float64), (n,)))
 
-    out = np.empty(n)
-    _mu_kernel(column(kappa), column(B), column(C), column(D), column(E), out)
-    return out
+    mu_out, slope_out = np.empty(n), np.empty(n)
+    _mu_kernel(column(kappa), column(B), column(C), column(D), column(E), mu_out, slope_out)
+    return mu_out, slope_out
 
 
 def dmu_dkappa(

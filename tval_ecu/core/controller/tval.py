@@ -19,9 +19,11 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    force is :math:`F_f = F_{ref} - \hat F_r`, with :math:`\hat F_r` in the applied
    torques also bounded by the estimated present rear force plus this cycle's torque
    change (feedback: a rear wheel that spins because the belief's D is still too high
-   gives less than the belief says), and, past the peak of the mean curve, kept at
-   least at the present force when the rear torque is cut (the wheel slows back to its
-   peak and its inertia gives its spin to the road), and its torque the wheel's
+   gives less than the belief says), and, past the peak of the mean curve (the
+   particles' mean slope :math:`\sum_i W^i \mu'_i(\hat\kappa)` negative at the belief's
+   slip), kept at least at the present force when the rear torque is cut (the wheel
+   slows back to its peak and its inertia gives its spin to the road), and its torque
+   the wheel's
    quasi-static balance :math:`u_{k,a} = R F_f + f_{rr} R F_{z,f} + I_w a_{ref} / R`. A
    torque-controlled wheel settles at the slip where the tyre gives that force on the
    stable side of its curve if and only if :math:`|F_f|` is below the tyre's peak
@@ -85,7 +87,7 @@ from tval_ecu.core.controller.regulation import (
 )
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, dmu_dkappa, mu_particles
+from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_particles
 from tval_ecu.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -295,16 +297,20 @@ def tval_step(
     # back at once below the torque its force can balance, instead of at the DCEE's
     # 100 N m per cycle (at low speed a wheel spins up to a slip of 1 within a few
     # cycles). The slip is the measured one where the wheel speeds are fresh.
+    speed = float(mean_state[0])
+    # The belief's rear slip: for the past-the-peak rule below, which a single noisy
+    # measured slip misjudges at low speed (0.5 rad/s of noise on an axle's two wheel
+    # speeds is a slip of 0.02 at 8.5 m/s).
+    est_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
     if not math.isfinite(rear_slip):
-        speed = float(mean_state[0])
-        rear_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
+        rear_slip = est_slip
     present_n = rear_force_now_n
     if abs(rear_slip) > tuning.max_rear_slip:
         # Spinning: the force now is the belief's friction at the measured slip (on the
         # flat part of the curve the slip's noise hardly matters), without the
         # estimator's one-cycle lag; the front wheel answers it at once.
         b, c, d, e = particles[3], particles[4], particles[5], particles[6]
-        present_n = float(weights @ mu_particles(rear_slip, b, c, d, e)) * fz_rear_n
+        present_n = float(weights @ mu_and_slope_particles(rear_slip, b, c, d, e)[0]) * fz_rear_n
         grip_n = SPIN_CUT * min(abs(present_n), max(peak_mu, 0.0) * fz_rear_n)
         if not math.isfinite(grip_n):
             grip_n = 0.0
@@ -317,11 +323,6 @@ def tval_step(
             rear = max(
                 rear, -r * grip_n + f_rr * r * fz_rear_n + inertia_nm, min(driver_nm[2], 0.0)
             )
-
-    def past_peak() -> bool:
-        # The mean parameters' curve falls at the measured slip.
-        b, c, d, e = (float(mean_state[i]) for i in range(3, 7))
-        return bool(dmu_dkappa(abs(rear_slip), b, c, d, e) < 0.0)
 
     def reactive(rear_nm: float, feedback: bool = False) -> tuple[float, float, float]:
         # Expected rear force at rear_nm (torque balance capped by each particle's peak,
@@ -343,11 +344,19 @@ def tval_step(
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
                 f_rear = min(f_rear, present_n + max(change_n, 0.0))
-                if rear_slip > PAST_PEAK_MIN_SLIP and f_rear < present_n and past_peak():
+                if (
+                    est_slip > PAST_PEAK_MIN_SLIP
+                    and f_rear < present_n
+                    and past_peak(est_slip, particles, weights)
+                ):
                     f_rear = present_n
             else:
                 f_rear = max(f_rear, present_n + min(change_n, 0.0))
-                if rear_slip < -PAST_PEAK_MIN_SLIP and f_rear > present_n and past_peak():
+                if (
+                    est_slip < -PAST_PEAK_MIN_SLIP
+                    and f_rear > present_n
+                    and past_peak(est_slip, particles, weights)
+                ):
                     f_rear = present_n
             # The front answers a share of the change from the present force (tuning).
             if tuning.front_anticipation < 1.0:
@@ -450,6 +459,22 @@ def _clip(x: float, lo: float, hi: float) -> float:
     if not math.isfinite(x):
         return 0.0
     return min(max(x, lo), hi)
+
+
+def past_peak(slip: float, particles: FloatArray, weights: FloatArray) -> bool:
+    r"""Whether the belief's mean curve falls at ``slip``: :math:`\sum_i W^i \mu'_i(|\kappa|) < 0`.
+
+    The weighted mean of the particles' slopes (the slope of the mean curve), not the
+    slope of the mean parameters' curve: for a belief spread over E that is no curve of
+    the belief's (on eudc-mixed, seed 4 at 30.77 s, the mean parameters' E of -3.8 put
+    its peak at a slip of 0.08 while the rear was on the rising side of the true wet
+    curve at 0.08-0.1, and the reactive front braked for a force that was not there;
+    docs/controller.md, "The prior's E"). The caller passes the belief's slip, not the
+    measured one: at 8.5 m/s the measured slip's noise is 0.02, and on seed 5 a sample of
+    0.102 where the wheel was at 0.055 fired the rule the same way.
+    """
+    b, c, d, e = particles[3], particles[4], particles[5], particles[6]
+    return bool(weights @ mu_and_slope_particles(abs(slip), b, c, d, e)[1] < 0.0)
 
 
 @jit.kernel
