@@ -23,8 +23,8 @@ action TVAL would take). Per side of the car (both sides alike, all N m and N pe
    particles' mean slope :math:`\sum_i W^i \mu'_i(\hat\kappa)` negative at the belief's
    slip), kept at least at the present force when the rear torque is cut (the wheel
    slows back to its peak and its inertia gives its spin to the road), and its torque
-   the wheel's
-   quasi-static balance :math:`u_{k,a} = R F_f + f_{rr} R F_{z,f} + I_w a_{ref} / R`. A
+   the wheel's quasi-static balance :math:`u_{k,a} = R F_f + f_{rr} R F_{z,f} + I_w
+   a_{ref} / R`. A
    torque-controlled wheel settles at the slip where the tyre gives that force on the
    stable side of its curve if and only if :math:`|F_f|` is below the tyre's peak
    :math:`\hat D F_{z,f}`: the availability check (:mod:`.regulation`) requires it.
