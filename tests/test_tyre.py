@@ -3,7 +3,7 @@ import pytest
 
 from sim_bench.surfaces import BUILTIN_SURFACES
 from tval_ecu.core.prior import PRIOR_BOX
-from tval_ecu.core.tyre import dmu_dkappa, mu, mu_and_slope, peak, slip_ratio
+from tval_ecu.core.tyre import mu, mu_and_slope, peak, slip_ratio
 
 PARAMS = [
     (15.0, 1.6, 1.1, 0.4),
@@ -39,7 +39,9 @@ def test_peak_below_d_when_curvature_stops_phi_short():
 def test_odd_symmetry(params):
     k = np.linspace(-1.0, 1.0, 2001)
     np.testing.assert_allclose(mu(-k, *params), -mu(k, *params), rtol=0, atol=1e-15)
-    np.testing.assert_allclose(dmu_dkappa(-k, *params), dmu_dkappa(k, *params), rtol=1e-13)
+    np.testing.assert_allclose(
+        mu_and_slope(-k, *params)[1], mu_and_slope(k, *params)[1], rtol=1e-13
+    )
 
 
 @pytest.mark.parametrize("params", PARAMS)
@@ -47,7 +49,7 @@ def test_derivative_matches_central_differences(params):
     k = np.linspace(-0.8, 0.8, 161)
     h = 1e-6
     fd = (mu(k + h, *params) - mu(k - h, *params)) / (2 * h)
-    np.testing.assert_allclose(dmu_dkappa(k, *params), fd, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(mu_and_slope(k, *params)[1], fd, rtol=1e-6, atol=1e-7)
     value, _ = mu_and_slope(k, *params)
     np.testing.assert_array_equal(value, mu(k, *params))
 

@@ -193,13 +193,6 @@ def mu_and_slope_particles(
     return mu_out, slope_out
 
 
-def dmu_dkappa(
-    kappa: ArrayLike, B: ArrayLike, C: ArrayLike, D: ArrayLike, E: ArrayLike
-) -> FloatArray:
-    """Slip derivative of the Magic Formula, d mu / d kappa (see :func:`mu_and_slope`)."""
-    return mu_and_slope(kappa, B, C, D, E)[1]
-
-
 def slip_ratio(omega_rad_s: ArrayLike, speed_m_s: ArrayLike, radius_m: float) -> FloatArray:
     r"""Longitudinal slip ratio (eq. slip) with a guarded denominator.
 

@@ -87,7 +87,7 @@ from tval_ecu.core.controller.regulation import (
 )
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.estimator.model import LongitudinalModel
-from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_particles
+from tval_ecu.core.tyre import mu_and_slope_particles, slip_ratio
 from tval_ecu.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
@@ -297,11 +297,10 @@ def tval_step(
     # back at once below the torque its force can balance, instead of at the DCEE's
     # 100 N m per cycle (at low speed a wheel spins up to a slip of 1 within a few
     # cycles). The slip is the measured one where the wheel speeds are fresh.
-    speed = float(mean_state[0])
     # The belief's rear slip: for the past-the-peak rule below, which a single noisy
     # measured slip misjudges at low speed (0.5 rad/s of noise on an axle's two wheel
     # speeds is a slip of 0.02 at 8.5 m/s).
-    est_slip = (float(mean_state[2]) * r - speed) / max(abs(speed), SLIP_SPEED_FLOOR_M_S)
+    est_slip = float(slip_ratio(float(mean_state[2]), float(mean_state[0]), r))
     if not math.isfinite(rear_slip):
         rear_slip = est_slip
     present_n = rear_force_now_n
