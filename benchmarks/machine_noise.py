@@ -9,7 +9,14 @@ is what the machine adds: other processes, the hypervisor, caches and clocks. Co
 with ``tval-ecu timing``'s spread run just before or after: a cycle whose p99.9 / p50
 is close to this ratio has no data-dependent tail of its own left.
 
-Run: ``.venv/bin/python benchmarks/machine_noise.py [--repetitions 5000]``.
+``--clock-gaps S`` also spins for S seconds doing nothing but read the clock, and
+counts the gaps between successive reads: how long the machine takes a running thread
+away (another thread on its core, interrupts, or on a VM the host descheduling the
+virtual CPU, which the guest may not account as steal time). No cycle can promise a
+maximum below the largest gap. Run it alone, and again while something else keeps the
+other cores busy: a host that shares the VM's cores shows it there.
+
+Run: ``.venv/bin/python benchmarks/machine_noise.py [--repetitions 5000] [--clock-gaps 60]``.
 """
 
 from __future__ import annotations
@@ -38,12 +45,44 @@ def _cloud(n: int, speed_m_s: float, radius_m: float) -> np.ndarray:
     return x
 
 
+#: Gaps between clock reads (ns) counted by ``--clock-gaps``.
+GAP_THRESHOLDS_NS = (100_000, 1_000_000, 5_000_000, 10_000_000)
+
+
+def clock_gaps(seconds: float) -> dict[str, float | int]:
+    """Spin for ``seconds`` reading ``perf_counter_ns``; count and size the gaps."""
+    now = time.perf_counter_ns
+    end = now() + round(seconds * 1e9)
+    floor = GAP_THRESHOLDS_NS[0]
+    gaps: list[int] = []
+    reads = 0
+    prev = now()
+    while prev < end:
+        t = now()
+        if t - prev > floor:
+            gaps.append(t - prev)
+        prev = t
+        reads += 1
+    figures: dict[str, float | int] = {"seconds": seconds, "reads": reads}
+    for threshold in GAP_THRESHOLDS_NS:
+        figures[f"gaps_over_{threshold // 1000}_us"] = sum(g > threshold for g in gaps)
+    figures["largest_gap_us"] = max(gaps, default=0) / 1e3
+    return figures
+
+
 def main() -> None:
     """Time the fixed workload and print (and optionally write) its percentiles."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repetitions", type=int, default=5000)
     parser.add_argument("--warmup", type=int, default=200)
     parser.add_argument("--particles", type=int, default=10_000)
+    parser.add_argument(
+        "--clock-gaps",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="also spin S seconds reading the clock and report its gaps (module docstring)",
+    )
     parser.add_argument("--json", default=None, help="also write the figures here")
     args = parser.parse_args()
 
@@ -74,7 +113,7 @@ def main() -> None:
         times[k] = time.perf_counter_ns() - t0
     t_us = times[args.warmup :] / 1e3
     p50, p99, p999 = (float(np.percentile(t_us, q)) for q in (50, 99, 99.9))
-    figures = {
+    figures: dict[str, object] = {
         "repetitions": int(t_us.size),
         "p50_us": p50,
         "p99_us": p99,
@@ -87,6 +126,16 @@ def main() -> None:
         f"{t_us.size} repetitions: p50 {p50:.0f} us, p99 {p99:.0f}, p99.9 {p999:.0f}, "
         f"max {t_us.max():.0f}; p99.9 / p50 = {p999 / p50:.2f}"
     )
+    if args.clock_gaps > 0.0:
+        gaps = clock_gaps(args.clock_gaps)
+        figures["clock_gaps"] = gaps
+        counts = ", ".join(
+            f"{gaps[f'gaps_over_{t // 1000}_us']} over {t / 1e6:g} ms" for t in GAP_THRESHOLDS_NS
+        )
+        print(
+            f"clock reads for {args.clock_gaps:g} s: {gaps['reads']} reads, gaps {counts}; "
+            f"largest {gaps['largest_gap_us']:.0f} us"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(figures, f, indent=2)

@@ -117,6 +117,13 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="run on the fixed-rate scheduler and the wall clock; report the start jitter",
     )
+    timing.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run the trace this many times; report all runs' cycles, each run's total "
+        "and each cycle's shortest run (its cost without the machine's noise)",
+    )
     timing.add_argument("--json", type=Path, default=None, help="also write the report here")
     return parser
 
@@ -128,17 +135,22 @@ def _timing(args: argparse.Namespace) -> int:
             raise TimingError(f"--cycles {args.cycles} must be >= 1")
         if args.warmup < 0:
             raise TimingError(f"--warmup {args.warmup} must be >= 0")
+        if args.repeat < 1:
+            raise TimingError(f"--repeat {args.repeat} must be >= 1")
         config = with_rate(with_particles(load_config(args.config), particles), args.rate_hz)
         if args.tval_policy is not None:
             config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
         db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
         trace = args.trace if args.trace is not None else builtin_trace_path()
         frames = read_inputs(trace, db)
-        result = run_timing(db, config, frames, args.cycles, args.warmup, args.realtime)
+        results = [
+            run_timing(db, config, frames, args.cycles, args.warmup, args.realtime)
+            for _ in range(args.repeat)
+        ]
     except (EcuConfigError, DbcError, TimingError, EcuSetupError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
-    report = timing_report(result)
+    report = timing_report(results)
     report["trace"] = str(trace)
     print(format_report(report))
     if args.json is not None:

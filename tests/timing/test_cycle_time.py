@@ -13,7 +13,9 @@ from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime import app as app_module
 from tval_ecu.runtime.app import STAGES
 from tval_ecu.runtime.timing import (
+    OFF_CPU_NS,
     TimingError,
+    TimingResult,
     builtin_trace_path,
     read_inputs,
     run_timing,
@@ -64,6 +66,52 @@ def test_a_step_that_raises_is_timed_as_a_whole(monkeypatch):
     result = run_timing(DB, config, read_inputs(REFERENCE, DB), cycles=20, warmup=5)
     assert result.stage_ns.shape == (20, len(STAGES)) and np.all(result.stage_ns >= 0)
     assert np.all(result.stage_ns[:, STAGES.index("encode")] < 1_000_000)
+
+
+def _result(stage_us, cpu_us, call_us):
+    stage = np.zeros((len(stage_us), len(STAGES)), dtype=np.int64)
+    stage[:, :2] = np.array(stage_us, dtype=np.int64) * 1000  # drain, decode_monitor
+    return TimingResult(
+        period_ns=10_000_000, particles=300, stage_ns=stage, lateness_ns=None, rss_mb=50.0,
+        overruns=0, active_cycles=0, resamples=0,
+        cpu_ns=np.array(cpu_us, dtype=np.int64) * 1000,
+        call_wall_ns=np.array(call_us, dtype=np.int64) * 1000,
+    )  # fmt: skip
+
+
+def test_repeated_runs_pool_their_cycles_and_keep_each_cycles_shortest_run():
+    # Three cycles of two stages (the others zero).
+    # Run a totals 100, 500, 300 us; run b 400, 200, 300 us.
+    a = _result([[60, 40], [450, 50], [200, 100]], [100, 500, 150], [101, 502, 300])
+    b = _result([[300, 100], [150, 50], [250, 50]], [400, 200, 300], [400, 200, 300])
+    report = timing_report([a, b])
+    assert report["cycles"] == 3 and report["repeat"] == 2
+    assert report["total"]["max_us"] == 500.0 and report["stages"]["drain"]["max_us"] == 450.0
+    assert [r["max_us"] for r in report["runs"]] == [500.0, 400.0]
+    assert report["min_over_runs"]["max_us"] == 300.0  # min(100, 400), min(500, 200), 300
+    assert report["min_over_runs"]["p50_us"] == 200.0
+    # Off the CPU: wall minus CPU time of the cycle's call, never negative.
+    assert report["off_cpu"]["max_us"] == 150.0 and report["cpu"]["max_us"] == 500.0
+    assert report["off_cpu_cycles"] == 1 and OFF_CPU_NS == 100_000
+    single = timing_report(a)
+    assert single["repeat"] == 1 and "min_over_runs" not in single
+    with pytest.raises(TimingError, match="different numbers of cycles"):
+        timing_report([a, _result([[1, 1]], [2], [2])])
+    with pytest.raises(TimingError, match="no timing run"):
+        timing_report([])
+
+
+def test_a_repeated_run_reports_each_run_and_the_cycles_cpu_time(tmp_path, capsys):
+    out = tmp_path / "t.json"
+    args = ["timing", "--trace", str(REFERENCE), "--particles", "300", "--cycles", "100"]
+    assert ecu_main([*args, "--warmup", "20", "--repeat", "2", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["cycles"] == 100 and report["repeat"] == 2 and len(report["runs"]) == 2
+    assert report["min_over_runs"]["max_us"] <= min(r["max_us"] for r in report["runs"])
+    assert report["cpu"]["p50_us"] > 0 and report["off_cpu"]["p50_us"] >= 0
+    assert "min over runs" in capsys.readouterr().out
+    assert ecu_main([*args, "--repeat", "0"]) == 2
+    assert "--repeat 0 must be >= 1" in capsys.readouterr().err
 
 
 def test_bad_traces_and_rates_are_refused_with_the_reason(tmp_path, capsys):

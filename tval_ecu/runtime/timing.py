@@ -17,6 +17,13 @@ they run on the fixed-rate scheduler and the wall clock, and the start lateness 
 cycle against its deadline is reported as the scheduler's jitter. The first ``warmup``
 cycles are excluded. The garbage collector is frozen and disabled, as in the real-time
 runner. Peak RSS is the process's (``getrusage``), so it includes Python and numpy.
+
+What the machine adds. Around each cycle the harness also reads the thread's CPU clock
+(``thread_time_ns``): wall time beyond it is time the cycle's thread did not run. A
+cycle slow *on* the CPU did more work or ran slower (caches, clock, a host that steals
+without the guest accounting it). Repeating the run (``--repeat``) replays the same
+inputs through the same deterministic cycle, so the shortest of a cycle's runs is its
+own cost; the spread above it is the machine's (:func:`timing_report`).
 """
 
 from __future__ import annotations
@@ -24,6 +31,8 @@ from __future__ import annotations
 import gc
 import itertools
 import resource
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -44,6 +53,8 @@ from tval_ecu.runtime.scheduler import run_fixed_rate
 BUILTIN_TRACE = "timing_eudc_mixed_100s.log.gz"
 #: Cycles excluded at the start (first filter steps, first calls into numpy).
 DEFAULT_WARMUP = 200
+#: Wall time off the CPU (ns) past which a cycle counts as preempted in the report.
+OFF_CPU_NS = 100_000
 
 
 class TimingError(ValueError):
@@ -85,11 +96,21 @@ class TimingResult:
     overruns: int
     active_cycles: int
     resamples: int
+    #: Per measured cycle: the thread's CPU time over ``EcuApp.cycle`` and the wall time
+    #: over the same call (``thread_time_ns`` and ``perf_counter_ns`` around it).
+    cpu_ns: npt.NDArray[np.int64]
+    call_wall_ns: npt.NDArray[np.int64]
 
     @property
     def total_ns(self) -> npt.NDArray[np.int64]:
         """Whole-cycle duration of each measured cycle."""
         result: npt.NDArray[np.int64] = self.stage_ns.sum(axis=1)
+        return result
+
+    @property
+    def off_cpu_ns(self) -> npt.NDArray[np.int64]:
+        """Wall time of each cycle in which its thread did not run (wall minus CPU time)."""
+        result: npt.NDArray[np.int64] = np.maximum(self.call_wall_ns - self.cpu_ns, 0)
         return result
 
 
@@ -151,6 +172,8 @@ def run_timing(
         raise
     stamps = StageStamps(total - warmup)
     lateness = np.zeros(total, dtype=np.int64)
+    cpu_ns = np.zeros(total, dtype=np.int64)
+    call_wall_ns = np.zeros(total, dtype=np.int64)
     active = 0
     k = 0  # frames fed
     n = 0  # cycles run
@@ -166,7 +189,10 @@ def run_timing(
         if n == warmup:
             app.stage_stamps = stamps
         sim_clock.set_ns(t)
+        c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
         out = app.cycle(t)
+        w1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+        cpu_ns[n], call_wall_ns[n] = c1 - c0, w1 - w0
         if out is not None and out.status.blend_weight > 0.0 and n >= warmup:
             active += 1
         drain(feeder, 1_000_000)  # the ECU's own frames: not needed, not kept
@@ -209,17 +235,33 @@ def run_timing(
         overruns=overruns,
         active_cycles=active,
         resamples=pf.counters.resamples if pf is not None else 0,
+        cpu_ns=cpu_ns[warmup:],
+        call_wall_ns=call_wall_ns[warmup:],
     )
 
 
-def timing_report(result: TimingResult) -> dict[str, Any]:
-    """The JSON report of a timing run.
+def timing_report(results: TimingResult | Sequence[TimingResult]) -> dict[str, Any]:
+    """The JSON report of one timing run, or of several runs of the same trace.
 
-    Keys: ``period_us``, ``particles``, ``cycles``, ``total``, ``stages`` (each timing with
-    ``p50_us``, ``p99_us``, ``p999_us``, ``max_us`` and its shares of the period) and
-    ``rss_mb``; in real-time mode also ``jitter`` and ``overruns``.
+    Keys: ``period_us``, ``particles``, ``cycles`` (per run), ``total``, ``stages`` (each
+    timing with ``p50_us``, ``p99_us``, ``p999_us``, ``max_us`` and its shares of the
+    period, over the cycles of every run) and ``rss_mb``; ``cpu`` (the cycle thread's CPU
+    time per cycle), ``off_cpu`` (wall minus CPU time: the cycle's thread was not running,
+    preempted by another thread or, on a VM, by the host where the guest accounts steal
+    time) and ``off_cpu_cycles`` (cycles with more than :data:`OFF_CPU_NS` of it);
+    ``repeat`` and ``runs`` (each run's ``total``); with more than one run also
+    ``min_over_runs``: the timing of each cycle's shortest run. The runs replay the same
+    inputs through the same deterministic cycle, so each cycle does the same work in
+    each, and the shortest is its cost without the machine's interference (as timeit's
+    best of several). In real-time mode also ``jitter`` and ``overruns``.
     """
-    period_us = result.period_ns / 1e3
+    runs = [results] if isinstance(results, TimingResult) else list(results)
+    if not runs:
+        raise TimingError("no timing run to report")
+    first = runs[0]
+    if any(r.stage_ns.shape != first.stage_ns.shape for r in runs):
+        raise TimingError("the runs to pool measured different numbers of cycles")
+    period_us = first.period_ns / 1e3
 
     def entry(x_ns: npt.NDArray[np.int64]) -> dict[str, float]:
         stats = percentiles_us(x_ns)
@@ -227,20 +269,30 @@ def timing_report(result: TimingResult) -> dict[str, Any]:
         stats["share_of_period_p999"] = stats["p999_us"] / period_us
         return stats
 
+    stage_ns = np.concatenate([r.stage_ns for r in runs])
+    off_cpu = np.concatenate([r.off_cpu_ns for r in runs])
     report: dict[str, Any] = {
         "period_us": period_us,
-        "particles": result.particles,
-        "cycles": int(result.stage_ns.shape[0]),
-        "total": entry(result.total_ns),
-        "stages": {name: entry(result.stage_ns[:, i]) for i, name in enumerate(STAGES)},
-        "rss_mb": result.rss_mb,
-        "active_learning_cycles": result.active_cycles,
-        "resamples": result.resamples,
-        "mode": "realtime" if result.lateness_ns is not None else "back_to_back",
+        "particles": first.particles,
+        "cycles": int(first.stage_ns.shape[0]),
+        "total": entry(stage_ns.sum(axis=1)),
+        "stages": {name: entry(stage_ns[:, i]) for i, name in enumerate(STAGES)},
+        "cpu": entry(np.concatenate([r.cpu_ns for r in runs])),
+        "off_cpu": percentiles_us(off_cpu),
+        "off_cpu_cycles": int(np.count_nonzero(off_cpu > OFF_CPU_NS)),
+        "repeat": len(runs),
+        "runs": [percentiles_us(r.total_ns) for r in runs],
+        "rss_mb": max(r.rss_mb for r in runs),
+        "active_learning_cycles": first.active_cycles,
+        "resamples": first.resamples,
+        "mode": "realtime" if first.lateness_ns is not None else "back_to_back",
     }
-    if result.lateness_ns is not None:
-        report["jitter"] = percentiles_us(np.abs(result.lateness_ns))
-        report["overruns"] = result.overruns
+    if len(runs) > 1:
+        report["min_over_runs"] = entry(np.min([r.total_ns for r in runs], axis=0))
+    lateness = [r.lateness_ns for r in runs if r.lateness_ns is not None]
+    if lateness:
+        report["jitter"] = percentiles_us(np.abs(np.concatenate(lateness)))
+        report["overruns"] = sum(r.overruns for r in runs)
     return report
 
 
@@ -254,6 +306,10 @@ def format_report(report: dict[str, Any]) -> str:
         f"{'p99.9/period':>14}",
     ]
     rows = [*report["stages"].items(), ("total", report["total"])]
+    if "min_over_runs" in report:
+        rows.append(("min over runs", report["min_over_runs"]))
+    rows.append(("cpu (thread)", report["cpu"]))
+    rows.append(("off cpu", {**report["off_cpu"], "share_of_period_p999": None}))
     if "jitter" in report:
         rows.append(("jitter (start)", {**report["jitter"], "share_of_period_p999": None}))
     for name, s in rows:
@@ -261,6 +317,14 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(
             f"{name:<16}{s['p50_us']:>10.1f}{s['p99_us']:>10.1f}{s['p999_us']:>10.1f}"
             f"{s['max_us']:>10.1f}" + ("" if share is None else f"{100 * share:>13.1f}%")
+        )
+    lines.append(f"{report['off_cpu_cycles']} cycles more than {OFF_CPU_NS // 1000} us off the CPU")
+    if "overruns" in report:
+        lines.append(f"{report['overruns']} overruns (cycles past their period)")
+    if report["repeat"] > 1:
+        lines.append(
+            f"{report['repeat']} runs, total p99.9 / max (us): "
+            + ", ".join(f"{r['p999_us']:.0f} / {r['max_us']:.0f}" for r in report["runs"])
         )
     lines.append(f"peak RSS {report['rss_mb']:.1f} MB")
     return "\n".join(lines)
