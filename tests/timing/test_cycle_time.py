@@ -143,9 +143,13 @@ def test_p99_stays_below_the_period_at_a_small_configuration():
 def test_budget_whole_cycle_at_10000_particles():
     """Issue 10's required column: p99.9 <= 2,000 us, max < 10,000 us (100 Hz, N = 10,000)."""
     result = run_timing(DB, default_config(), read_inputs(builtin_trace_path(), DB))
-    total = timing_report(result)["total"]
-    assert total["p999_us"] <= 2000.0, total
-    assert total["max_us"] < 10_000.0, total
+    report = timing_report(result)
+    total = report["total"]
+    # On failure, also what the thread spent on and off the CPU: a long cycle counted as
+    # CPU time is the code's or a stalled virtual CPU's, one off the CPU was preempted.
+    seen = {key: report[key] for key in ("total", "cpu", "off_cpu", "off_cpu_cycles")}
+    assert total["p999_us"] <= 2000.0, seen
+    assert total["max_us"] < 10_000.0, seen
 
 
 @pytest.mark.timing_strict
