@@ -22,6 +22,11 @@ Definitions:
   (``FMAX_REAR_STD_FINE``) and :math:`\sigma_{F,prior} = \sigma_{D,prior} F_{z,r}` the
   prior's (D uniform on the prior box, :math:`F_{z,r} = F^*_r / \hat D` at the same
   tick); the variance reduction is reported too, as the paper's -99.998 % reads as one.
+- **Calibration at cycle end**: the maximum rear force's error
+  :math:`(\hat D - D) F_{z,r}` over its published standard deviation
+  :math:`\sigma_{F,end}`. Over many cycles a calibrated belief gives a mean square of
+  1 and few cycles beyond 2 or 3 in absolute value; a larger figure means a belief more
+  confident than its errors (``docs/controller.md``, "The standard-deviation row").
 - **D error after a change**: :math:`(\hat D - D)/D` at ``AFTER_CHANGE_S`` after the
   start and after each surface change (or at the segment's last tick if it is shorter),
   for every policy: it compares TVAL with the passive filter and torque vectoring always on.
@@ -109,6 +114,7 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
         fz = fmax / float(d_hat[last]) if d_hat[last] > 0 else math.nan
         prior_std = PRIOR_D_STD * fz
         reduction = 1.0 - fstd / prior_std if prior_std > 0 else math.nan
+        error_n = float(d_hat[last] - d_true[last]) * fz
         out_cycles.append(
             {
                 "t_start_s": float(t[first]),
@@ -126,6 +132,8 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
                 "fmax_rear_std_prior_n": prior_std,
                 "fmax_rear_std_reduction_pct": float(100.0 * reduction),
                 "fmax_rear_var_reduction_pct": float(100.0 * (1.0 - (1.0 - reduction) ** 2)),
+                "fmax_rear_error_n": _finite_or_none(error_n),
+                "fmax_rear_error_over_std": (_finite_or_none(error_n / fstd) if fstd > 0 else None),
             }
         )
     err = ts["accel_m_s2"] - expected_accel_m_s2(ts, vehicle)
@@ -165,6 +173,13 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
     for c in out_cycles:
         if c["t_full_s"] is not None:
             by_surface.setdefault(c["surface"], []).append(abs(c["d_error_end_pct"]))
+    z = np.array(
+        [
+            c["fmax_rear_error_over_std"]
+            for c in out_cycles
+            if c["t_full_s"] is not None and c["fmax_rear_error_over_std"] is not None
+        ]
+    )
     # Cycles that reach w1 = 1 but never identify D count as infinitely slow.
     full_times = [
         math.inf if c["identified_after_full_s"] is None else c["identified_after_full_s"]
@@ -183,6 +198,8 @@ def learning_figures(ts: dict[str, npt.NDArray[Any]], vehicle: VehicleParams) ->
             (c["fmax_rear_std_reduction_pct"] for c in out_cycles if c["t_full_s"] is not None),
             default=None,
         ),
+        "fmax_rear_error_over_std_abs_max": float(np.max(np.abs(z))) if z.size else None,
+        "fmax_rear_error_over_std_mean_square": float(np.mean(z * z)) if z.size else None,
         "accel_error_active_m_s2": _stats(err[active]),
         "accel_error_inactive_m_s2": _stats(err[~active]),
         "active_time_s": float(np.sum(active) * (t[1] - t[0])) if t.size > 1 else 0.0,

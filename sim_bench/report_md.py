@@ -230,6 +230,7 @@ def _cycles(tval: dict[str, Any]) -> list[str]:
             fmt(c["identified_after_full_s"]),
             fmt(c["fmax_rear_std_end_n"]),
             fmt(c["fmax_rear_std_reduction_pct"]),
+            fmt(c.get("fmax_rear_error_over_std")),
         ]
         for c in tval["cycles"]
     ]
@@ -244,6 +245,7 @@ def _cycles(tval: dict[str, Any]) -> list[str]:
         "identified after (s)",
         "std F*_r at end (N)",
         "std reduction (%)",
+        "F*_r error / std",
     ]
     return _table(header, rows) if rows else ["No learning cycle.", ""]
 

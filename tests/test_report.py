@@ -197,10 +197,11 @@ def _on_a_terminal(args):
 
 
 def test_progress_bar_shows_simulated_time_and_the_ecu_mode_unless_quiet(tmp_path):
-    # Long enough (about 2 s here) for tqdm's 0.5 s refresh to draw the bar at least once.
-    args = ["run", "--scenario", "short-mixed", "--duration", "3", "--particles", "5000"]
+    # Long enough (about 1.7 s here; 3 s of drive took 0.5 s, and then the bar was
+    # sometimes never redrawn) for tqdm's 0.5 s refresh to draw the bar at least once.
+    args = ["run", "--scenario", "short-mixed", "--duration", "10", "--particles", "5000"]
     args += ["--out", str(tmp_path / "o"), "--no-plots"]
     shown = _on_a_terminal(args)
     bars = [line for line in shown.splitlines() if "tick/s" in line]
-    assert any(re.search(r"/300 .*, t=\d+\.\d s, ECU [A-Z_]+", bar) for bar in bars), bars
+    assert any(re.search(r"/1000 .*, t=\d+\.\d s, ECU [A-Z_]+", bar) for bar in bars), bars
     assert "tick/s" not in _on_a_terminal([*args, "--quiet"])

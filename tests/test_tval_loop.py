@@ -156,6 +156,11 @@ def test_learning_figures_on_a_hand_made_series():
     assert c["d_error_end_pct"] == pytest.approx(2.0)
     prior_std = (1.6 - 0.2) / np.sqrt(12.0) * 4000.0
     assert c["fmax_rear_std_reduction_pct"] == pytest.approx(100.0 * (1 - 10.0 / prior_std))
+    # Calibration: the force error 0.01 x 4,000 N = 40 N against a 10 N standard deviation.
+    assert c["fmax_rear_error_n"] == pytest.approx(40.0)
+    assert c["fmax_rear_error_over_std"] == pytest.approx(4.0)
+    assert figures["fmax_rear_error_over_std_abs_max"] == pytest.approx(4.0)
+    assert figures["fmax_rear_error_over_std_mean_square"] == pytest.approx(16.0)
     assert figures["active_time_s"] == pytest.approx(0.99)
     # The car rolls with no request: the expected acceleration is the rolling resistance.
     expected = -9.81 * VEHICLE.rolling_resistance_coeff
