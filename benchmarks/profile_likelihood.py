@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from sim_bench.report import read_timeseries
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.vehicle import load_vehicle
@@ -76,8 +77,7 @@ def main() -> None:
     parser.add_argument("--truth", type=float, nargs=4, metavar=("B", "C", "D", "E"))
     args = parser.parse_args()
 
-    with np.load(args.run / "timeseries.npz") as f:
-        run = {k: f[k] for k in ("t_s", "speed_m_s", "omega_rad_s", "torque_nm", "accel_m_s2")}
+    run = read_timeseries(args.run)
     t = run["t_s"]
     cycles = np.flatnonzero((t >= args.t0) & (t < args.t1) & (np.arange(t.size) < t.size - 1))
     model = LongitudinalModel(load_vehicle())

@@ -270,25 +270,26 @@ def timing_report(results: TimingResult | Sequence[TimingResult]) -> dict[str, A
         return stats
 
     stage_ns = np.concatenate([r.stage_ns for r in runs])
+    totals = [r.total_ns for r in runs]
     off_cpu = np.concatenate([r.off_cpu_ns for r in runs])
     report: dict[str, Any] = {
         "period_us": period_us,
         "particles": first.particles,
         "cycles": int(first.stage_ns.shape[0]),
-        "total": entry(stage_ns.sum(axis=1)),
+        "total": entry(np.concatenate(totals)),
         "stages": {name: entry(stage_ns[:, i]) for i, name in enumerate(STAGES)},
         "cpu": entry(np.concatenate([r.cpu_ns for r in runs])),
         "off_cpu": percentiles_us(off_cpu),
         "off_cpu_cycles": int(np.count_nonzero(off_cpu > OFF_CPU_NS)),
         "repeat": len(runs),
-        "runs": [percentiles_us(r.total_ns) for r in runs],
+        "runs": [percentiles_us(t) for t in totals],
         "rss_mb": max(r.rss_mb for r in runs),
         "active_learning_cycles": first.active_cycles,
         "resamples": first.resamples,
         "mode": "realtime" if first.lateness_ns is not None else "back_to_back",
     }
     if len(runs) > 1:
-        report["min_over_runs"] = entry(np.min([r.total_ns for r in runs], axis=0))
+        report["min_over_runs"] = entry(np.min(totals, axis=0))
     lateness = [r.lateness_ns for r in runs if r.lateness_ns is not None]
     if lateness:
         report["jitter"] = percentiles_us(np.abs(np.concatenate(lateness)))

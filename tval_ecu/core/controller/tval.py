@@ -343,20 +343,17 @@ def tval_step(
             change_n = (rear_nm - rear_applied_nm) / r
             if rear_nm >= 0.0:
                 f_rear = min(f_rear, present_n + max(change_n, 0.0))
-                if (
-                    est_slip > PAST_PEAK_MIN_SLIP
-                    and f_rear < present_n
-                    and past_peak(est_slip, particles, weights)
-                ):
-                    f_rear = present_n
             else:
                 f_rear = max(f_rear, present_n + min(change_n, 0.0))
-                if (
-                    est_slip < -PAST_PEAK_MIN_SLIP
-                    and f_rear > present_n
-                    and past_peak(est_slip, particles, weights)
-                ):
-                    f_rear = present_n
+            # Driving (sign 1) a cut lowers the force below the present one; braking
+            # (sign -1) it raises it: in both, the rule keeps the present force.
+            sign = 1.0 if rear_nm >= 0.0 else -1.0
+            if (
+                sign * est_slip > PAST_PEAK_MIN_SLIP
+                and sign * (present_n - f_rear) > 0.0
+                and past_peak(est_slip, particles, weights)
+            ):
+                f_rear = present_n
             # The front answers a share of the change from the present force (tuning).
             if tuning.front_anticipation < 1.0:
                 f_rear = present_n + tuning.front_anticipation * (f_rear - present_n)
