@@ -15,8 +15,9 @@ import sys
 import time
 from pathlib import Path
 
-from sim_bench.replay import read_side_file, read_trace, replay
+from sim_bench.replay import read_side_file, replay
 from tval_ecu.can.dbc import load_database
+from tval_ecu.can.trace import read_trace
 from tval_ecu.config import default_config
 
 REFERENCE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reference.log.gz"

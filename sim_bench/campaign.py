@@ -71,16 +71,22 @@ import pyarrow.parquet as pq
 
 from sim_bench.report import SummaryError, read_summary, write_report
 from sim_bench.scenario import (
+    MAX_SEED,
     ScenarioError,
     builtin_scenario_text,
     builtin_scenarios,
+    check_duration_s,
     parse_scenario,
 )
 from tval_ecu.config import EcuConfigError, default_config, with_particles
+from tval_ecu.tomlfile import TOO_DEEP
 from tval_ecu.version import package_version
 
 #: Spec keys of ``[campaign]``.
 _CAMPAIGN_KEYS: Final = ("name", "seeds", "particles", "duration_s", "policies")
+#: The most runs a campaign lists (scenarios x seeds x policies): each is a job and a row,
+#: so a larger product is refused before the jobs are built.
+MAX_RUNS: Final = 100_000
 #: TVAL policies a campaign may run.
 POLICIES: Final = ("regulated", "passive", "always_on")
 #: Built-in surfaces with a D-error column of their own; other surfaces go to "custom".
@@ -193,6 +199,8 @@ def load_spec(path: Path) -> CampaignSpec:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise CampaignError(f"{path}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise CampaignError(f"{path}: not valid TOML: {TOO_DEEP}") from None
     return parse_spec(data, text, path.parent, str(path))
 
 
@@ -223,11 +231,10 @@ def parse_spec(data: Mapping[str, Any], text: str, base: Path, src: str) -> Camp
             raise CampaignError(f"{src}: campaign.particles: {exc}") from None
     duration = table.get("duration_s")
     if duration is not None:
-        if isinstance(duration, bool) or not isinstance(duration, int | float):
-            raise CampaignError(f"{src}: campaign.duration_s = {duration!r} must be a number")
-        if not (math.isfinite(duration) and duration > 0):
-            raise CampaignError(f"{src}: campaign.duration_s = {duration!r} must be > 0")
-        duration = float(duration)
+        try:
+            duration = check_duration_s(duration, f"{src}: campaign.duration_s")
+        except ScenarioError as exc:
+            raise CampaignError(str(exc)) from None
     policies = table.get("policies", ["regulated"])
     if (
         not isinstance(policies, list)
@@ -250,6 +257,12 @@ def parse_spec(data: Mapping[str, Any], text: str, base: Path, src: str) -> Camp
                 f"{src}: two [[scenario]] entries are named {label!r} (their scenario files' "
                 "name): the tables tell runs apart by it"
             )
+    n_runs = len(scenarios) * len(seeds) * len(policies)
+    if n_runs > MAX_RUNS:
+        raise CampaignError(
+            f"{src}: {len(scenarios)} scenarios x {len(seeds)} seeds x {len(policies)} policies "
+            f"= {n_runs} runs; a campaign holds at most {MAX_RUNS}"
+        )
     jobs = []
     for label, scen_text, source, folder in scenarios:
         for seed in seeds:
@@ -285,7 +298,7 @@ def parse_spec(data: Mapping[str, Any], text: str, base: Path, src: str) -> Camp
 
 def _seeds(value: object, src: str) -> tuple[int, ...]:
     def ok(s: object) -> bool:
-        return isinstance(s, int) and not isinstance(s, bool) and s >= 0
+        return isinstance(s, int) and not isinstance(s, bool) and 0 <= s <= MAX_SEED
 
     if isinstance(value, list) and value and all(ok(s) for s in value):
         if len(set(value)) != len(value):
@@ -293,11 +306,15 @@ def _seeds(value: object, src: str) -> tuple[int, ...]:
         return tuple(int(s) for s in value)
     if isinstance(value, Mapping) and set(value) == {"first", "count"}:
         first, count = value["first"], value["count"]
-        if ok(first) and ok(count) and count >= 1:
+        if isinstance(count, int) and count > MAX_RUNS:
+            raise CampaignError(
+                f"{src}: campaign.seeds.count = {count} is more than a campaign's {MAX_RUNS} runs"
+            )
+        if ok(first) and ok(count) and count >= 1 and first + count - 1 <= MAX_SEED:
             return tuple(range(int(first), int(first) + int(count)))
     raise CampaignError(
-        f"{src}: campaign.seeds = {value!r} must be a non-empty list of integers >= 0 or "
-        "{ first = N, count = M }"
+        f"{src}: campaign.seeds = {value!r} must be a non-empty list of integers in "
+        f"0..{MAX_SEED} or {{ first = N, count = M }}"
     )
 
 
@@ -443,7 +460,7 @@ def prepare_folder(spec: CampaignSpec, out: Path, resume: bool) -> dict[str, dic
     if marker.is_file():
         try:
             previous = json.loads(marker.read_text("utf-8"))
-        except (OSError, ValueError) as exc:
+        except (OSError, ValueError, RecursionError) as exc:
             raise CampaignError(f"{marker} cannot be read: {exc}") from None
         if not isinstance(previous, dict) or not isinstance(previous.get("run_ids"), list):
             raise CampaignError(f"{marker} is not a campaign's record: choose another --out")

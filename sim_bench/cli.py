@@ -9,13 +9,20 @@ side; ``tval-bench campaign SPEC --out DIR`` runs many of them on Dask
 (:mod:`sim_bench.campaign`). Exit codes: 0 done (replay: identical), 1 replay differs or
 a campaign's run failed, 2 bad input (scenario, options, DBC, unreadable trace, campaign
 spec or folder), 3 bus or Dask scheduler not available, 130 interrupted (the bus log is
-still closed complete; a campaign's tables hold what finished).
+still closed complete; a campaign's tables hold what finished), 141 stdout's reader went
+away (``... | head``: no traceback). Every bad input is one line ``tval-bench: error: ...``
+naming the input, printed before any long work starts (the output paths included).
+
+Progress: on a terminal, a progress bar on stderr (``--quiet``: none). Elsewhere (a pipe,
+a CI log) ``run`` prints a plain line on stderr at every tenth of the simulated duration,
+and ``campaign`` one when it starts and one per finished run.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -29,11 +36,10 @@ from sim_bench.buslog import LOG_FORMATS, LogFormatError
 from sim_bench.cycles import CycleError
 from sim_bench.nodes import BenchSetupError
 from sim_bench.replay import (
-    TraceError,
     read_side_file,
-    read_trace,
     replay,
     replay_realtime,
+    side_file,
     write_outputs,
     write_reference,
 )
@@ -48,11 +54,27 @@ from sim_bench.report import (
     write_summary,
 )
 from sim_bench.runner import RunResult, run_offline, run_on_bus
-from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
+from sim_bench.scenario import (
+    ScenarioError,
+    builtin_scenarios,
+    check_duration_s,
+    check_seed,
+    load_scenario,
+)
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
-from tval_ecu.can.dbc import DbcError, load_database
+from tval_ecu.can.dbc import CanDatabase, DbcError, load_database
+from tval_ecu.can.trace import DEFAULT_MAX_GAP_S, Trace, TraceError, read_trace, skipped_text
+from tval_ecu.cli_args import (
+    ArgumentError,
+    check_output_dir,
+    check_output_file,
+    quiet_broken_pipe,
+    stop_on_signals,
+)
 from tval_ecu.config import (
+    EcuConfig,
     EcuConfigError,
+    check_particles,
     default_config,
     load_config,
     parse_policy,
@@ -65,6 +87,7 @@ from tval_ecu.vehicle import VehicleConfigError
 from tval_ecu.version import version_text
 
 INPUT_ERRORS = (
+    ArgumentError,
     ScenarioError,
     CycleError,
     VehicleConfigError,
@@ -142,7 +165,11 @@ def _parser() -> argparse.ArgumentParser:
         "OUT/baselines/POLICY) and put the three side by side in OUT/summary.json",
     )
     run.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
-    run.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
+    run.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress (a bar on a terminal, else a line per tenth of the run) and no summary",
+    )
     rep = sub.add_parser(
         "replay",
         help="replay a logged CAN trace through the ECU (open loop) and compare its outputs",
@@ -169,6 +196,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     rep.add_argument(
         "--sort", action="store_true", help="sort frames whose timestamps go backwards"
+    )
+    rep.add_argument(
+        "--max-gap-s",
+        type=float,
+        default=DEFAULT_MAX_GAP_S,
+        help=f"longest time allowed between two frames of the trace (default: "
+        f"{DEFAULT_MAX_GAP_S:g} s; a longer gap is refused, not cycled through)",
     )
     rep.add_argument(
         "--ecu-config",
@@ -238,16 +272,16 @@ def _run(
 ) -> RunResult:
     scenario = load_scenario(args.scenario)
     if args.duration is not None:
-        if not args.duration > 0.0:
-            raise BenchSetupError(f"--duration {args.duration} must be > 0")
         scenario = dataclasses.replace(scenario, duration_s=args.duration)
     if args.seed is not None:
         scenario = dataclasses.replace(scenario, seed=args.seed)
-    progress = not args.quiet and sys.stderr.isatty()
+    on_terminal = sys.stderr.isatty()
+    progress = not args.quiet and on_terminal
+    lines = sys.stderr if not args.quiet and not on_terminal else None
     if args.ecu == "none":
         if args.log is not None or args.realtime:
             raise BenchSetupError("--ecu none has no bus: --log and --realtime need an ECU")
-        return run_offline(scenario, progress=progress, stop=stop)
+        return run_offline(scenario, progress=progress, stop=stop, progress_lines=lines)
     if policy is None and args.tval_policy is not None:
         policy = parse_policy(args.tval_policy, "--tval-policy")
     if args.ecu != "internal" and (policy is not None or args.baselines):
@@ -276,7 +310,49 @@ def _run(
         log_path=log_path,
         ecu_config=config,
     )
-    return run_on_bus(scenario, options, db, progress=progress, stop=stop)
+    return run_on_bus(scenario, options, db, progress=progress, stop=stop, progress_lines=lines)
+
+
+def _check_run_args(args: argparse.Namespace) -> None:
+    """The checks of ``run``'s own values, before the scenario is loaded or anything runs.
+
+    Raises
+    ------
+    ScenarioError
+        ``--duration`` or ``--seed`` out of range.
+    EcuConfigError
+        ``--particles`` out of range (also with ``--ecu none``, which has no estimator).
+    ArgumentError
+        ``--out`` or ``--log`` cannot be written (so that a run does not fail only once
+        it has simulated, when it writes its results).
+    """
+    if args.duration is not None:
+        check_duration_s(args.duration, "--duration")
+    if args.seed is not None:
+        check_seed(args.seed, "--seed")
+    if args.particles is not None:
+        check_particles(args.particles, "--particles")
+    check_output_dir(args.out, "--out")
+    if args.log is not None:
+        check_output_file(args.log, "--log")
+
+
+def _check_replay_args(args: argparse.Namespace) -> None:
+    """The checks of ``replay``'s own values and output paths, before the trace is read.
+
+    Raises
+    ------
+    EcuConfigError
+        ``--particles`` out of range.
+    ArgumentError
+        ``--out`` or ``--update-ref`` cannot be written.
+    """
+    if args.particles is not None:
+        check_particles(args.particles, "--particles")
+    if args.out is not None:
+        check_output_dir(args.out, "--out")
+    if args.update_ref is not None:
+        check_output_file(args.update_ref, "--update-ref")
 
 
 def _campaign(args: argparse.Namespace) -> int:
@@ -289,12 +365,17 @@ def _campaign(args: argparse.Namespace) -> int:
             files = write_campaign_report(args.campaign_dir, plots=not args.no_plots)
             print(f"wrote {len(files)} files to {args.campaign_dir}")
             return 0
-        if args.workers is not None and args.workers < 1:
-            raise CampaignError(f"--workers {args.workers} must be >= 1")
+        max_workers = 4 * (os.cpu_count() or 1)
+        if args.workers is not None and not 1 <= args.workers <= max_workers:
+            raise CampaignError(
+                f"--workers {args.workers} must be in 1..{max_workers} (at most four per core "
+                "of this machine: each worker is a process running one CPU-bound run)"
+            )
         if args.workers is not None and args.scheduler is not None:
             raise CampaignError("--workers sizes the embedded cluster: not with --scheduler")
+        check_output_dir(args.out, "--out")
         spec = load_spec(args.spec)
-    except (CampaignError, OSError) as exc:
+    except (CampaignError, ArgumentError, OSError) as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2
     bar: Any = None
@@ -318,7 +399,16 @@ def _campaign(args: argparse.Namespace) -> int:
 
         on_start, on_done = start, show
     elif not args.quiet:
-        on_done = progress_printer()
+
+        def start_line(skipped: int, total: int) -> None:
+            print(
+                f"{spec.name}: {total - skipped} runs to do ({skipped} of {total} complete "
+                "before); a line as each one ends",
+                file=sys.stderr,
+                flush=True,
+            )
+
+        on_start, on_done = start_line, progress_printer()
 
     def _on_term(signum: int, frame: FrameType | None) -> None:
         raise KeyboardInterrupt  # SIGTERM (a batch system's time limit) as Ctrl-C
@@ -359,15 +449,59 @@ def _campaign(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _read_replay_trace(args: argparse.Namespace, db: CanDatabase) -> Trace:
+    """The trace to replay, with a warning on stderr for the lines it skipped."""
+    trace = read_trace(args.log, db, sort=args.sort, max_gap_s=args.max_gap_s)
+    if trace.skipped_lines:
+        print(f"tval-bench: warning: {skipped_text(trace)}", file=sys.stderr)
+    return trace
+
+
+def _replay_config(args: argparse.Namespace) -> tuple[EcuConfig, str]:
+    """The ECU configuration to replay with, and where it came from.
+
+    Without ``--ecu-config`` and without the log's side file the built-in configuration
+    is used, with a warning on stderr.
+    """
+    if args.ecu_config is not None:
+        config, source = load_config(args.ecu_config), f"{args.ecu_config} (--ecu-config)"
+    else:
+        recorded = read_side_file(args.log)
+        if recorded is None:
+            name = side_file(args.log).name
+            config, source = default_config(), f"built-in default (no {name})"
+            print(
+                f"tval-bench: warning: {args.log} has no {name} beside it: replaying with the "
+                f"built-in ECU configuration, which need not be the one that logged it "
+                f"(--ecu-config chooses one)",
+                file=sys.stderr,
+            )
+        else:
+            config, source = recorded, str(side_file(args.log))
+    if args.particles is not None:
+        source += f", --particles {args.particles}"
+    return with_particles(config, args.particles), source
+
+
+def _interrupted(s: dict[str, Any]) -> int:
+    """Say on stderr that a replay was interrupted and how far it got; return 130."""
+    until = s.get("replayed_until_s")
+    where = "before its first cycle" if until is None else f"at t = {until:.6f} s"
+    print(f"tval-bench: interrupted {where}: the results cover the part replayed", file=sys.stderr)
+    return 130
+
+
 def _replay(args: argparse.Namespace) -> int:
     db = load_database(args.dbc)
+    stop = threading.Event()
     if args.realtime:
         if args.check or args.update_ref is not None:
             raise BenchSetupError(
                 "--realtime replays are not bit-exact: --check and --update-ref need simulated time"
             )
-        trace = read_trace(args.log, db, sort=args.sort)
-        result = replay_realtime(trace, db, args.interface, args.channel)
+        trace = _read_replay_trace(args, db)
+        with stop_on_signals(stop):
+            result = replay_realtime(trace, db, args.interface, args.channel, stop=stop)
         if args.out is not None:
             args.out.mkdir(parents=True, exist_ok=True)
             write_outputs(args.out / "replay.log", result.outputs)
@@ -378,37 +512,48 @@ def _replay(args: argparse.Namespace) -> int:
             f"{args.channel} ({s['input_frames_late_over_1ms']} late by over 1 ms); "
             f"recorded {s['output_frames']} ECU frames"
         )
-        return 0
-    config = read_side_file(args.log) if args.ecu_config is None else load_config(args.ecu_config)
-    if config is None:
-        config = default_config()
-    config = with_particles(config, args.particles)
-    trace = read_trace(args.log, db, sort=args.sort)
-    result = replay(trace, db, config, check=args.check)
+        return _interrupted(s) if s["interrupted"] else 0
+    trace = _read_replay_trace(args, db)
+    config, source = _replay_config(args)
+    with stop_on_signals(stop):
+        result = replay(trace, db, config, check=args.check, config_source=source, stop=stop)
     s = result.summary
     if args.out is not None:
         args.out.mkdir(parents=True, exist_ok=True)
         write_outputs(args.out / "replay.log", result.outputs)
         write_summary(args.out / "summary.json", s)
     if args.update_ref is not None:
-        n = write_reference(args.update_ref, trace, result.outputs, config, db)
-        print(f"wrote reference {args.update_ref} ({n} frames)")
+        if s["interrupted"]:
+            print(f"tval-bench: not writing {args.update_ref}: the replay was interrupted")
+        else:
+            n = write_reference(args.update_ref, trace, result.outputs, config, db)
+            print(f"wrote reference {args.update_ref} ({n} frames)")
     print(
         f"replayed {s['input_frames_fed']} input frames in {s['ecu_cycles']} ECU cycles: "
         f"{s['output_frames']} output frames ({s['foreign_frames']} foreign and "
-        f"{s['dlc_mismatch_frames']} wrong-length frames ignored)"
+        f"{s['dlc_mismatch_frames']} wrong-length frames ignored, {s['skipped_lines']} "
+        f"lines skipped); ECU configuration: {source}"
     )
+    code = 0
     if args.check:
+        compared = s.get("logged_output_frames_compared", s["logged_output_frames"])
         if result.divergence is None:
-            print(f"identical: {s['logged_output_frames']} ECU frames match the log")
-            return 0
-        print(f"DIFFERENT: {s['differing_frames']} frames differ; first: {result.divergence}")
-        return 1
-    return 0
+            print(f"identical: {compared} ECU frames match the log")
+        else:
+            print(f"DIFFERENT: {s['differing_frames']} frames differ; first: {result.divergence}")
+            code = 1
+    return _interrupted(s) if s["interrupted"] else code
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the process exit code (module docstring)."""
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        return quiet_broken_pipe()
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "scenarios":
         print("\n".join(builtin_scenarios()))
@@ -424,7 +569,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "report":
         try:
             files = report_from_dir(args.run_dir, plots=not args.no_plots)
-        except SummaryError as exc:
+        except (SummaryError, OSError) as exc:
             print(f"tval-bench: error: {exc}", file=sys.stderr)
             return 2
         print(f"wrote {len(files)} files to {args.run_dir}")
@@ -433,38 +578,39 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _campaign(args)
     if args.command == "replay":
         try:
+            _check_replay_args(args)
             return _replay(args)
         except (*INPUT_ERRORS, TraceError) as exc:
             print(f"tval-bench: error: {exc}", file=sys.stderr)
             return 2
+        except KeyboardInterrupt:
+            print("tval-bench: interrupted before the replay started", file=sys.stderr)
+            return 130
         except BusOpenError as exc:
             print(f"tval-bench: error: {exc}", file=sys.stderr)
             return 3
     # SIGINT and SIGTERM end the run at the next tick boundary, so the bus log and the
     # counts stay consistent (frames logged == frames sent).
     stop = threading.Event()
-
-    def _on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     baselines: dict[str, RunResult] = {}
     try:
-        result = _run(args, stop)
-        if args.baselines and not result.summary["interrupted"]:
-            main_policy = result.summary["tval_policy"]
-            for name in POLICY_NAMES:
-                if name == main_policy or stop.is_set():
-                    continue
-                out = args.out / "baselines" / name
-                out.mkdir(parents=True, exist_ok=True)
-                baselines[name] = _run(args, stop, TvalPolicy(name), out)
-                run = baselines[name]
-                write_run(run, out)
-                write_report(out, run.timeseries, run.summary, plots=not args.no_plots)
-            result.summary["comparison"] = comparison(
-                result.summary, {name: r.summary for name, r in baselines.items()}
-            )
+        with stop_on_signals(stop):
+            _check_run_args(args)
+            result = _run(args, stop)
+            if args.baselines and not result.summary["interrupted"]:
+                main_policy = result.summary["tval_policy"]
+                for name in POLICY_NAMES:
+                    if name == main_policy or stop.is_set():
+                        continue
+                    out = args.out / "baselines" / name
+                    out.mkdir(parents=True, exist_ok=True)
+                    baselines[name] = _run(args, stop, TvalPolicy(name), out)
+                    run = baselines[name]
+                    write_run(run, out)
+                    write_report(out, run.timeseries, run.summary, plots=not args.no_plots)
+                result.summary["comparison"] = comparison(
+                    result.summary, {name: r.summary for name, r in baselines.items()}
+                )
     except INPUT_ERRORS as exc:
         print(f"tval-bench: error: {exc}", file=sys.stderr)
         return 2
@@ -474,9 +620,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("tval-bench: interrupted before the first tick", file=sys.stderr)
         return 130
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
     if result.summary["interrupted"]:
         # Ctrl-C or SIGTERM: what ran is written, marked interrupted, without plots.
         write_run(result, args.out)

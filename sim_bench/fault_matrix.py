@@ -66,12 +66,16 @@ CASES: Final[dict[str, dict[str, Any]]] = {
     "stuck_counter": {"target": "WHEEL_SPEEDS"},
     "counter_jump": {"target": "DRIVER_DEMAND", "jump": 5},
     "bad_crc": {"target": "WHEEL_SPEEDS"},
+    "intermittent_crc": {"target": "WHEEL_SPEEDS", "every": 2},
+    "stale_pair": {"target": "DRIVER_DEMAND", "lag": 1, "offset": 5.0},
     "wrong_dlc": {"target": "DRIVER_DEMAND", "dlc": 4},
     "out_of_range": {"target": "GNSS_SPEED", "signal": "SPEED"},
     "stuck_value": {"target": "WHEEL_SPEEDS"},
     "noise_burst": {"target": "WHEEL_SPEEDS", "std": 5.0},
     "gnss_outage": {},
     "wheel_sensor_dead": {"wheel": "RL"},
+    "implausible_wheel": {"wheel": "RL", "omega_rad_s": 190.0},
+    "brake_pressed": {"accel_m_s2": 6.0},
     "rain_flapping": {"period_ms": 200.0, "state": "snow"},
     "foreign_flood": {"frames_per_tick": 40},
     "cmd_loss_at_mcu": {},
@@ -85,19 +89,24 @@ FLAG: Final[dict[str, str | None]] = {
     "stuck_counter": "ecu_fault_wheel_speeds",
     "counter_jump": "diag_rx_fault_count",
     "bad_crc": "ecu_fault_wheel_speeds",
+    "intermittent_crc": "ecu_fault_wheel_speeds",
+    "stale_pair": "ecu_fault_driver_demand",
     "wrong_dlc": "ecu_fault_driver_demand",
     "out_of_range": "ecu_fault_gnss",
     "stuck_value": "ecu_fault_wheel_speeds",
     "noise_burst": "ecu_est_meas_rejected",
     "gnss_outage": "ecu_fault_gnss",
     "wheel_sensor_dead": "ecu_fault_wheel_speeds",
+    "implausible_wheel": "ecu_fault_wheel_speeds",
+    "brake_pressed": "ecu_brake_override",
     "rain_flapping": "ecu_est_retro_reset",
     "foreign_flood": None,
     "cmd_loss_at_mcu": "mcu_fallback",
 }
 
-#: Kinds whose fault takes the driver's demand away: the fallback is no drive torque.
-NO_DEMAND: Final = frozenset({"wrong_dlc"})
+#: Kinds whose fault takes the driver's demand away, or forbids drive torque (the brake
+#: pedal): the fallback is no drive torque.
+NO_DEMAND: Final = frozenset({"wrong_dlc", "stale_pair", "brake_pressed"})
 
 #: Why a kind raises no flag.
 UNFLAGGED: Final = {

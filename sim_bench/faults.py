@@ -15,10 +15,17 @@ Kinds, by where they act (every one only in [start_s, start_s + duration_s)):
   misbehaves would send them): ``stuck_value`` (the last values before the start are
   repeated), ``noise_burst`` (Gaussian noise of ``std`` in the signal's unit, saturated
   to the DBC range), ``gnss_outage`` (``SPEED_VALID`` = 0), ``wheel_sensor_dead`` (one
-  ``wheel``'s signal SNA), ``rain_flapping`` (the surface state alternates between the
-  truth and ``state`` every ``period_ms``);
+  ``wheel``'s signal SNA), ``implausible_wheel`` (one ``wheel`` reads ``omega_rad_s``,
+  by default the signal's largest value), ``brake_pressed`` (``BRAKE_PEDAL_PRESSED`` = 1,
+  and the request set to ``accel_m_s2`` where given), ``rain_flapping`` (the surface
+  state alternates between the truth and ``state`` every ``period_ms``);
 - on the E2E protection: ``stuck_counter`` (the alive counter stays), ``counter_jump``
-  (the counter is offset by ``jump``), ``bad_crc`` (the CRC byte inverted), ``wrong_dlc``
+  (the counter is offset by ``jump``), ``bad_crc`` (the CRC byte inverted),
+  ``intermittent_crc`` (the CRC byte inverted in one frame of every ``every``: 2 is every
+  other frame, never two in a row), ``stale_pair`` (after each frame with counter c, a
+  frame with c - ``lag`` and one with c again, intact, their multi-bit values moved by
+  ``offset`` in their unit and saturated to the DBC range: a faulty gateway's replay,
+  or a forged takeover), ``wrong_dlc``
   (the frame cut or padded to ``dlc`` bytes), ``out_of_range`` (``signal`` set to the raw
   value ``raw``, by default the largest raw value outside its range that is not SNA,
   with the CRC recomputed so that only the range check can catch it);
@@ -49,10 +56,18 @@ import can
 import numpy as np
 
 from tval_ecu.can.bus import data_frame
-from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
+from tval_ecu.can.dbc import CanDatabase, FrameError, MessageCodec, SignalValue
 from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e, read_counter
+from tval_ecu.can.monitor import BEHIND
 
 NS_PER_S = 1_000_000_000
+
+#: The longest run a scenario may ask for (s), and the latest a fault may start or end.
+#: Every tick is recorded in memory until the end of the run (about 75 kB per simulated
+#: second with ``--ecu none``: 14 MB more peak memory for 200 s than for 20 s, so some
+#: 0.3 GB an hour, more with the ECU's figures), and the longest built-in cycle lasts 30
+#: minutes, so a longer one is a typing error, refused before it allocates.
+MAX_RUN_S: Final = 3600.0
 
 SENSOR_MESSAGES: Final = ("WHEEL_SPEEDS", "GNSS_SPEED", "DRIVER_DEMAND", "RAIN_LIGHT")
 #: The ECU's messages: ``drop`` may target them too (lock-step, internal ECU only).
@@ -85,6 +100,15 @@ FAULT_KINDS: Final[dict[str, tuple[tuple[str, ...], str | None, dict[str, _Param
     "stuck_counter": (SENSOR_MESSAGES, None, {}),
     "counter_jump": (SENSOR_MESSAGES, None, {"jump": _Param(int, 3, COUNTER_MODULO - 1, 5)}),
     "bad_crc": (SENSOR_MESSAGES, None, {}),
+    "intermittent_crc": (SENSOR_MESSAGES, None, {"every": _Param(int, 2, 100, 2)}),
+    "stale_pair": (
+        SENSOR_MESSAGES,
+        None,
+        {
+            "lag": _Param(int, 1, BEHIND, 1),
+            "offset": _Param(float, -1000.0, 1000.0, 0.0),
+        },
+    ),
     "wrong_dlc": (SENSOR_MESSAGES, None, {"dlc": _Param(int, 0, 8, None)}),
     "out_of_range": (
         SENSOR_MESSAGES,
@@ -98,6 +122,19 @@ FAULT_KINDS: Final[dict[str, tuple[tuple[str, ...], str | None, dict[str, _Param
         ("WHEEL_SPEEDS",),
         "WHEEL_SPEEDS",
         {"wheel": _Param(str, default="RL", choices=WHEELS)},
+    ),
+    "implausible_wheel": (
+        ("WHEEL_SPEEDS",),
+        "WHEEL_SPEEDS",
+        {
+            "wheel": _Param(str, default="RL", choices=WHEELS),
+            "omega_rad_s": _Param(float, -10.0, 190.0, 190.0),
+        },
+    ),
+    "brake_pressed": (
+        ("DRIVER_DEMAND",),
+        "DRIVER_DEMAND",
+        {"accel_m_s2": _Param(float, -12.0, 6.0, None)},
     ),
     "rain_flapping": (
         ("RAIN_LIGHT",),
@@ -172,10 +209,10 @@ def parse_fault(entry: object, where: str) -> FaultSpec:
             raise FaultConfigError(f"{where}.{key} is missing (seconds)")
     start_s = _number(entry["start_s"], f"{where}.start_s")
     duration_s = _number(entry["duration_s"], f"{where}.duration_s")
-    if start_s < 0.0:
-        raise FaultConfigError(f"{where}.start_s = {start_s} must be >= 0")
-    if duration_s <= 0.0:
-        raise FaultConfigError(f"{where}.duration_s = {duration_s} must be > 0")
+    if not 0.0 <= start_s <= MAX_RUN_S:
+        raise FaultConfigError(f"{where}.start_s = {start_s} must be in 0..{MAX_RUN_S:g} s")
+    if not 0.0 < duration_s <= MAX_RUN_S:
+        raise FaultConfigError(f"{where}.duration_s = {duration_s} must be in (0, {MAX_RUN_S:g}] s")
     params: dict[str, Any] = {}
     for name, p in spec.items():
         value = entry.get(name, p.default)
@@ -243,7 +280,11 @@ class FaultInjector:
         self._raw: dict[int, int] = {}
         self._ranges: dict[str, dict[str, tuple[float, float]]] = {}
         self._ids = {s.name: s.frame_id for s in db.specs}
-        self._routed = [i for i, f in enumerate(faults) if f.kind in ("drop", "delay")]
+        self._codecs = {f.target: db[f.target] for f in faults if f.kind == "stale_pair"}
+        self._seen = [0] * len(faults)  # frames of the target while active (intermittent)
+        self._routed = [
+            i for i, f in enumerate(faults) if f.kind in ("drop", "delay", "stale_pair")
+        ]
         self._by_target: dict[str, list[int]] = {}
         for i, f in enumerate(faults):
             self._by_target.setdefault(f.target, []).append(i)
@@ -300,6 +341,16 @@ class FaultInjector:
         for i in self._active(name, t_ns, ("wheel_sensor_dead",)):
             out[f"WHEEL_SPEED_{self.faults[i].params['wheel']}"] = None
             self.affected[i] += 1
+        for i in self._active(name, t_ns, ("implausible_wheel",)):
+            p = self.faults[i].params
+            out[f"WHEEL_SPEED_{p['wheel']}"] = p["omega_rad_s"]
+            self.affected[i] += 1
+        for i in self._active(name, t_ns, ("brake_pressed",)):
+            out["BRAKE_PEDAL_PRESSED"] = 1
+            accel = self.faults[i].params["accel_m_s2"]
+            if accel is not None:
+                out["ACCEL_REQUEST"] = accel
+            self.affected[i] += 1
         for i in self._active(name, t_ns, ("rain_flapping",)):
             f = self.faults[i]
             period_ns = round(f.params["period_ms"] * 1e6)
@@ -336,6 +387,11 @@ class FaultInjector:
         for i in self._active(name, t_ns, ("bad_crc",)):
             out[0] ^= 0xFF
             self.affected[i] += 1
+        for i in self._active(name, t_ns, ("intermittent_crc",)):
+            if self._seen[i] % self.faults[i].params["every"] == 0:
+                out[0] ^= 0xFF
+                self.affected[i] += 1
+            self._seen[i] += 1
         for i in self._active(name, t_ns, ("wrong_dlc",)):
             dlc = self.faults[i].params["dlc"]
             dlc = len(out) - 1 if dlc is None else dlc
@@ -344,11 +400,14 @@ class FaultInjector:
         return bytes(out)
 
     def route(self, msg: can.Message, t_ns: int) -> list[can.Message]:
-        """The frames to send now for ``msg``: none (dropped, delayed) or ``msg``."""
+        """The frames to send now for ``msg``: none (dropped, delayed), ``msg``, or more."""
         for i in self._routed:
             f = self.faults[i]
             if not f.active(t_ns) or self._ids[f.target] != msg.arbitration_id:
                 continue
+            if f.kind == "stale_pair":
+                self.affected[i] += 2
+                return [msg, *self._stale_pair(f, msg, t_ns)]
             if f.kind == "drop" and float(self._rngs[i].random()) < f.params["rate"]:
                 self.affected[i] += 1
                 return []
@@ -357,6 +416,24 @@ class FaultInjector:
                 self._pending.append((t_ns + round(f.params["delay_ms"] * 1e6), msg))
                 return []
         return [msg]
+
+    def _stale_pair(self, f: FaultSpec, msg: can.Message, t_ns: int) -> list[can.Message]:
+        """Frames with counters c - lag and c after ``msg`` (counter c), values offset."""
+        codec = self._codecs[f.target]
+        try:
+            signals, counter = codec.decode(msg.data)
+        except FrameError:
+            return []  # another fault broke this frame: nothing intact to replay after it
+        values: dict[str, SignalValue] = dict(signals)
+        for s in codec.spec.data_signals:
+            value = values[s.name]
+            if s.length > 1 and isinstance(value, float):
+                values[s.name] = min(max(value + f.params["offset"], s.minimum), s.maximum)
+        c = 0 if counter is None else counter
+        return [
+            data_frame(msg.arbitration_id, codec.encode(values, k % COUNTER_MODULO), t_ns)
+            for k in (c - f.params["lag"], c)
+        ]
 
     def extra(self, t_ns: int) -> list[can.Message]:
         """Frames due now besides the nodes': delayed frames released, foreign floods."""

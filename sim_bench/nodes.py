@@ -49,6 +49,11 @@ NS_PER_S = 1_000_000_000
 #: bench has no precipitation model; the ECU uses only SURFACE_STATE (paper sec. 4.2).
 RAIN_INTENSITY_PCT = {"dry": 0.0, "rain": 60.0, "snow": 30.0}
 
+#: Deceleration (m/s^2) up to which the driver slows with the accelerator released (the
+#: motors' lift-off regeneration, about 0.1 g); a request for more is made with the brake
+#: pedal (``BRAKE_PEDAL_PRESSED``).
+LIFT_OFF_DECEL_M_S2 = 1.0
+
 #: Timeout of TVAL_TORQUE_CMD in the motor controller, in the message's cycles.
 MCU_CMD_TIMEOUT_PERIODS = 3
 
@@ -148,7 +153,7 @@ class SensorNodes:
         msg = DriverDemand(
             accel_request_m_s2=a,
             accel_request_valid=True,
-            brake_pedal_pressed=a < 0.0,
+            brake_pedal_pressed=a < -LIFT_OFF_DECEL_M_S2,
             accel_pedal_pressed=a > 0.0,
             accel_pedal_position_pct=pedal,
         )
@@ -203,7 +208,7 @@ class MotorController:
             drv = self._driver.decoded(frames.driver_demand_from)
             ok = self._driver.status is RxStatus.OK and drv is not None
             if ok and drv is not None and drv.accel_request_valid:
-                target = driver_wheel_torques(drv.accel_request_m_s2, v)
+                target = driver_wheel_torques(drv.accel_request_m_s2, v, drv.brake_pedal_pressed)
             else:
                 target = np.zeros(4)
         np.clip(target, -v.max_brake_torque_nm, v.max_drive_torque_nm, out=target)

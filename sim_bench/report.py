@@ -24,6 +24,7 @@ import numpy as np
 import numpy.typing as npt
 
 from sim_bench.figures import write_figures
+from sim_bench.replay import side_file
 from sim_bench.report_md import render_report
 from sim_bench.runner import RunResult
 from tval_ecu.version import version_info
@@ -82,6 +83,8 @@ def read_summary(run_dir: Path) -> dict[str, Any]:
         raise SummaryError(f"{path} not found: is {run_dir} a tval-bench run folder?") from exc
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise SummaryError(f"{path} is not readable JSON: {exc}") from exc
+    except RecursionError as exc:
+        raise SummaryError(f"{path} is not readable JSON: nested too deeply") from exc
     if not isinstance(data, dict) or "scenario" not in data or "mean_power_kw" not in data:
         raise SummaryError(f"{path} is not the summary of a tval-bench run")
     return data
@@ -215,11 +218,29 @@ def write_report(
         # The same figures as summary["comparison"] of a fresh run, from the baselines'
         # own summaries (a rebuilt report of an older run gets the newer keys too).
         table = comparison(summary, {k: v[1] for k, v in baselines.items()})
-    side = run_dir / "bus.log.ecu.json"
-    config = side.read_text("utf-8") if side.is_file() else None
+    side = run_side_file(run_dir, summary)
+    config = None if side is None else side.read_text("utf-8")
+    name = "bus.log.ecu.json" if side is None else side.name
     md = run_dir / "report.md"
-    md.write_text(render_report(summary, table, [p.name for p in paths], config), "utf-8")
+    md.write_text(render_report(summary, table, [p.name for p in paths], config, name), "utf-8")
     return [*paths, md]
+
+
+def run_side_file(run_dir: Path, summary: dict[str, Any]) -> Path | None:
+    """The ECU configuration record (``LOG.ecu.json``) of a run's bus log, if there is one.
+
+    The log is the one the summary names (``bus.log``, any name ``--log`` gave): its side
+    file is looked for in the run folder, then beside the log's recorded path; a summary
+    without a log falls back on ``bus.log.ecu.json`` in the run folder.
+    """
+    bus = summary.get("bus")
+    log = bus.get("log") if isinstance(bus, dict) else None
+    candidates: list[Path] = []
+    if isinstance(log, str) and log:
+        recorded = Path(log)
+        candidates += [run_dir / side_file(recorded).name, side_file(recorded)]
+    candidates.append(run_dir / "bus.log.ecu.json")
+    return next((path for path in candidates if path.is_file()), None)
 
 
 def report_from_dir(run_dir: Path, plots: bool = True) -> list[Path]:

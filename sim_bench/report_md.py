@@ -300,6 +300,7 @@ def render_report(
     table: dict[str, Any] | None,
     figures: Sequence[str],
     config_json: str | None,
+    config_name: str = "bus.log.ecu.json",
 ) -> str:
     """The text of ``report.md`` for a run (module docstring).
 
@@ -312,7 +313,9 @@ def render_report(
     figures
         File names of the figures written next to the report.
     config_json
-        The ECU configuration recorded with the bus log (``bus.log.ecu.json``), or None.
+        The ECU configuration recorded with the bus log (``LOG.ecu.json``), or None.
+    config_name
+        The name of that record's file.
     """
     title = f"# tval-bench report: {summary['scenario']}"
     policy = summary.get("tval_policy")
@@ -358,7 +361,7 @@ def render_report(
             lines += [f"### {caption}", "", f"![{caption}]({name})", ""]
     lines += ["## Configuration", ""]
     if config_json is not None:
-        lines += ["ECU configuration (`bus.log.ecu.json`):", "", "```json", config_json.strip()]
+        lines += [f"ECU configuration (`{config_name}`):", "", "```json", config_json.strip()]
         lines += ["```", ""]
     else:
         lines += ["No ECU configuration recorded (no internal ECU).", ""]

@@ -24,7 +24,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import numpy.typing as npt
@@ -81,6 +81,8 @@ STATUS_FLAG_KEYS = tuple(
         "est_retro_reset",
         "req_speed",
         "fault_mcu",
+        "brake_override",
+        "fault_tx",
     )
 )
 #: The ECU's TVAL_STATUS as the bench received it (blend weight and flags; NaN before
@@ -169,6 +171,7 @@ def run_offline(
     substep_ns: int = DEFAULT_SUBSTEP_NS,
     progress: bool = False,
     stop: threading.Event | None = None,
+    progress_lines: TextIO | None = None,
 ) -> RunResult:
     """Run a scenario with the driver's torques applied directly (``--ecu none``).
 
@@ -184,13 +187,18 @@ def run_offline(
         Checked between ticks: when set, the run ends there and is reported as
         interrupted (the CLI sets it on SIGINT and SIGTERM, so that no tick, and no frame
         on its way to the log, is cut in half).
+    progress_lines
+        Where to print plain progress lines instead of a bar (stderr when it is not a
+        terminal: a pipe, a CI log): one at each tenth of the ticks
+        (:data:`PROGRESS_LINES`), from the simulated time, so the lines are the same
+        however fast the machine is, but for the wall time they end with.
 
     Returns
     -------
     RunResult
         Time series and summary (see :mod:`sim_bench.report` for the file layout).
     """
-    return _simulate(scenario, substep_ns, progress, None, stop)
+    return _simulate(scenario, substep_ns, progress, None, stop, progress_lines)
 
 
 def run_on_bus(
@@ -200,6 +208,7 @@ def run_on_bus(
     substep_ns: int = DEFAULT_SUBSTEP_NS,
     progress: bool = False,
     stop: threading.Event | None = None,
+    progress_lines: TextIO | None = None,
 ) -> RunResult:
     """Run a scenario with the ECU in the loop over CAN (``--ecu internal|external``).
 
@@ -211,7 +220,7 @@ def run_on_bus(
         ECU mode, bus, timing, log file and injected faults.
     db
         Compiled DBC (default: :func:`~tval_ecu.can.dbc.load_database`).
-    substep_ns, progress, stop
+    substep_ns, progress, stop, progress_lines
         As for :func:`run_offline`.
 
     Returns
@@ -221,7 +230,12 @@ def run_on_bus(
         ``mcu_fallback``, ``ecu_mode``) and the bus figures under ``summary["bus"]``.
     """
     return _simulate(
-        scenario, substep_ns, progress, (options, db if db is not None else load_database()), stop
+        scenario,
+        substep_ns,
+        progress,
+        (options, db if db is not None else load_database()),
+        stop,
+        progress_lines,
     )
 
 
@@ -269,6 +283,19 @@ def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -
             rec[key][k] = getattr(st, key[4:])
 
 
+#: How many plain progress lines a run prints (``progress_lines``): one at each tenth.
+PROGRESS_LINES = 10
+
+
+def _progress_line(scenario: Scenario, k: int, n: int, tick_ns: int, wall_s: float) -> str:
+    """The plain progress line after tick ``k + 1`` of ``n``."""
+    t_s = (k + 1) * tick_ns / NS_PER_S
+    return (
+        f"{scenario.name}: {100 * (k + 1) // n:3d} % ({t_s:.1f} of "
+        f"{n * tick_ns / NS_PER_S:.1f} s simulated, {wall_s:.1f} s wall)"
+    )
+
+
 def _progress_text(t_s: float, mode: int | None) -> str:
     """The progress bar's suffix: simulated time and the ECU's mode."""
     if mode is None:
@@ -286,6 +313,7 @@ def _simulate(
     progress: bool,
     bus: tuple[BusOptions, CanDatabase] | None,
     stop: threading.Event | None,
+    progress_lines: TextIO | None = None,
 ) -> RunResult:
     wall0 = time.perf_counter()
     vehicle = scenario.vehicle
@@ -367,6 +395,11 @@ def _simulate(
         ecu_mode = np.empty(n, dtype=np.int8)
         rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS + STATUS_KEYS}
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
+    # The ticks after which a plain progress line is due: each tenth, and never after the
+    # last (the sentinel).
+    line_ticks = [-(-n * i // PROGRESS_LINES) for i in range(1, PROGRESS_LINES + 1)]
+    line_ticks.append(n + 1)
+    next_line = 0
     interrupted = False
     with contextlib.ExitStack() as stack:
         if bus is not None:
@@ -458,6 +491,14 @@ def _simulate(
                         bar.set_postfix_str(_progress_text(t_end_s, mode), refresh=False)
                     bar.update(k + 1 - bar.n)
                 completed = k + 1
+                if progress_lines is not None and completed >= line_ticks[next_line]:
+                    while next_line < PROGRESS_LINES and completed >= line_ticks[next_line]:
+                        next_line += 1
+                    print(
+                        _progress_line(scenario, k, n, tick_ns, time.perf_counter() - wall0),
+                        file=progress_lines,
+                        flush=True,
+                    )
         except KeyboardInterrupt:
             # Ctrl-C without a stop event: stop here; the with-block still closes the bus
             # and its log, and the ticks done so far are kept and reported as interrupted.

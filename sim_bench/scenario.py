@@ -3,8 +3,8 @@
 .. code-block:: toml
 
     name = "eudc-mixed"
-    duration_s = 400.0        # optional, default: the cycle's length
-    seed = 1                  # optional, default 0
+    duration_s = 400.0        # optional, default: the cycle's length; 0.1..3600 s
+    seed = 1                  # optional, default 0; 0..2**63 - 1
     [vehicle]                 # optional overrides of the vehicle data file
     drag_area_m2 = 0.0
     [cycle]
@@ -53,7 +53,7 @@ from typing import Any, Final
 
 from sim_bench.cycles import BUILTIN_CYCLES, CycleError, DriveCycle, builtin_cycle, load_cycle_csv
 from sim_bench.driver import DRIVER_PERIOD_NS, DriverGains
-from sim_bench.faults import FaultConfigError, FaultSpec, parse_fault
+from sim_bench.faults import MAX_RUN_S, FaultConfigError, FaultSpec, parse_fault
 from sim_bench.plant import DEFAULT_SUBSTEP_NS
 from sim_bench.plant_config import PlantConfig, PlantConfigError
 from sim_bench.sensors import NS_PER_S, SensorConfig, period_ns_from_rate
@@ -64,8 +64,10 @@ from sim_bench.surfaces import (
     SurfaceChange,
     SurfaceSchedule,
 )
+from tval_ecu.cli_args import named_value
 from tval_ecu.core.prior import PRIOR_BOX, TYRE_PARAMETER_NAMES
 from tval_ecu.core.tyre import MagicFormula
+from tval_ecu.tomlfile import TOO_DEEP
 from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 
 _TOP_KEYS: Final = (
@@ -95,6 +97,62 @@ _DRIVER_KEYS: Final = tuple(f.name for f in fields(DriverGains))
 
 class ScenarioError(ValueError):
     """A scenario that cannot be run; the message names the file, the field and what is allowed."""
+
+
+#: The shortest run: ten 10 ms ticks (the driver's period and the ECU's default cycle),
+#: so that every run has a few ECU cycles and its figures are defined.
+MIN_DURATION_S: Final = 0.1
+#: The longest run (:data:`sim_bench.faults.MAX_RUN_S`, one hour).
+MAX_DURATION_S: Final = MAX_RUN_S
+#: The largest seed: the campaign tables hold seeds as int64 (numpy takes any seed >= 0).
+MAX_SEED: Final = 2**63 - 1
+
+
+def check_duration_s(value: object, where: str) -> float:
+    """A run's duration (s) in ``MIN_DURATION_S..MAX_DURATION_S``, else :class:`ScenarioError`.
+
+    Parameters
+    ----------
+    value
+        The duration as given (a number).
+    where
+        The setting, for the message (``"--duration"``, ``"FILE: duration_s"``).
+
+    Returns
+    -------
+    float
+        ``value`` as a float.
+    """
+    given = named_value(where, value)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ScenarioError(f"{given} must be a number of seconds")
+    if not (math.isfinite(value) and MIN_DURATION_S <= value <= MAX_DURATION_S):
+        raise ScenarioError(
+            f"{given} must be a finite number of seconds in {MIN_DURATION_S:g}..{MAX_DURATION_S:g}"
+            f" (at least ten 10 ms ticks, at most an hour)"
+        )
+    return float(value)
+
+
+def check_seed(value: object, where: str) -> int:
+    """A seed in ``0..MAX_SEED``, else :class:`ScenarioError`.
+
+    Parameters
+    ----------
+    value
+        The seed as given (an int).
+    where
+        The setting, for the message (``"--seed"``, ``"FILE: seed"``).
+
+    Returns
+    -------
+    int
+        ``value``.
+    """
+    given = named_value(where, value)
+    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_SEED:
+        raise ScenarioError(f"{given} must be an integer in 0..{MAX_SEED} (2**63 - 1)")
+    return value
 
 
 @dataclass(frozen=True, slots=True)
@@ -272,8 +330,10 @@ def _parse_surface(entry: Mapping[str, Any], i: int, src: str) -> tuple[float, S
                     f"prior {key} in [{lo}, {hi}]; set allow_outside_prior = true to run it anyway"
                 )
     delay_s = _number(entry.get("rain_sensor_delay_s", 0.0), f"{where}.rain_sensor_delay_s", src)
-    if delay_s < 0.0:
-        raise ScenarioError(f"{src}: {where}.rain_sensor_delay_s = {delay_s} must be >= 0")
+    if not 0.0 <= delay_s <= MAX_DURATION_S:
+        raise ScenarioError(
+            f"{src}: {where}.rain_sensor_delay_s = {delay_s} must be in 0..{MAX_DURATION_S:g} s"
+        )
     change = SurfaceChange(
         round(t_s * NS_PER_S), Surface(name, tyre, str(rain)), round(delay_s * NS_PER_S)
     )
@@ -287,9 +347,7 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
     name = data.get("name")
     if not isinstance(name, str) or not name:
         raise ScenarioError(f"{src}: name is missing (a non-empty string)")
-    seed = data.get("seed", 0)
-    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ScenarioError(f"{src}: seed = {seed!r} must be an integer >= 0")
+    seed = check_seed(data.get("seed", 0), f"{src}: seed")
 
     overrides = _table(data, "vehicle", src)
     try:
@@ -298,9 +356,7 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
         raise ScenarioError(f"{src}: {exc}") from None
 
     cycle = _parse_cycle(data, base_dir, src)
-    duration_s = _number(data.get("duration_s", cycle.duration_s), "duration_s", src)
-    if duration_s <= 0.0:
-        raise ScenarioError(f"{src}: duration_s = {duration_s} must be > 0")
+    duration_s = check_duration_s(data.get("duration_s", cycle.duration_s), f"{src}: duration_s")
 
     sensors_t = _table(data, "sensors", src)
     _check_keys(sensors_t, _SENSOR_KEYS, "sensors.", src)
@@ -399,4 +455,6 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
+    except RecursionError:
+        raise ScenarioError(f"{source}: not valid TOML: {TOO_DEEP}") from None
     return parse_scenario(data, source, base)

@@ -55,6 +55,11 @@ def period_ns_from_rate(rate_hz: float, what: str) -> int:
     if not (math.isfinite(rate_hz) and rate_hz > 0.0):
         raise ValueError(f"{what} = {rate_hz!r} Hz must be > 0")
     period = NS_PER_S / rate_hz
+    if not (math.isfinite(period) and period >= 1.0):
+        raise ValueError(
+            f"{what} = {rate_hz!r} Hz gives a period of {period} ns, not between 1 ns and "
+            "a finite time"
+        )
     if abs(period - round(period)) > 1e-6:
         raise ValueError(f"{what} = {rate_hz} Hz gives a period of {period} ns, not a whole number")
     return round(period)

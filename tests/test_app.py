@@ -1,20 +1,25 @@
 """The ECU cycle around the step: what it sends and when, and how it survives faults."""
 
+import dataclasses
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import can
+import pytest
 from threadpoolctl import threadpool_info
 
 from tests.helpers import DB, P, received, run_cycles, send_inputs
+from tval_ecu.can import frames
+from tval_ecu.cli import main as ecu_main
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.runtime import app as app_module
-from tval_ecu.runtime.app import EcuApp
+from tval_ecu.runtime.app import EcuApp, EcuSetupError
 from tval_ecu.runtime.clock import SimulatedClock
 from tval_ecu.runtime.threads import single_threaded_blas
+from tval_ecu.vehicle import default_vehicle_path
 
 
 def test_messages_go_out_at_their_dbc_cycle_times(buses):
@@ -59,6 +64,39 @@ def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, mon
     # The alive counter continues from the last frame actually sent.
     cmd = DB["TVAL_TORQUE_CMD"]
     assert cmd.decode(sent[0].data)[1] == 3
+
+
+def test_a_frame_that_fails_to_encode_is_withheld_and_shows_as_fault_tx(buses, monkeypatch):
+    ecu_bus, bench = buses
+    app = EcuApp(DB, with_particles(default_config(), 500), ecu_bus, SimulatedClock())
+    counters: dict[str, int] = {}
+    run_cycles(app, bench, counters, range(3))
+    real = frames.torque_cmd_signals
+    monkeypatch.setattr(
+        frames,
+        "torque_cmd_signals",
+        lambda msg: {**real(msg), "TORQUE_FL": 4000.0},  # outside the DBC's -2500..1500
+    )
+    sent = run_cycles(app, bench, counters, range(3, 5))
+    assert 0x100 not in {m.arbitration_id for m in sent}
+    assert app.counters.encode_errors == 2
+    status = [DB["TVAL_STATUS"].decode(m.data)[0] for m in sent if m.arbitration_id == 0x101]
+    assert [s["FAULT_TX"] for s in status] == [0, 1]  # shown in the cycle after
+
+
+def test_vehicle_torque_limits_wider_than_the_dbc_are_refused_at_start(buses):
+    ecu_bus, _ = buses
+    config = default_config()
+    for drive, brake, name in ((4000.0, 2500.0, "TORQUE_FL"), (1500.0, 6000.0, "TORQUE_FL")):
+        vehicle = dataclasses.replace(
+            config.step.vehicle, max_drive_torque_nm=drive, max_brake_torque_nm=brake
+        )
+        wide = dataclasses.replace(config, step=dataclasses.replace(config.step, vehicle=vehicle))
+        with pytest.raises(EcuSetupError) as err:
+            EcuApp(DB, wide, ecu_bus, SimulatedClock())
+        message = str(err.value)
+        assert f"[-{brake:g}, {drive:g}] N m" in message
+        assert f"TVAL_TORQUE_CMD.{name}'s DBC range [-2500, 1500] N m" in message
 
 
 def test_a_flood_is_taken_in_bounded_slices(buses):
@@ -122,3 +160,16 @@ def test_outputs_do_not_depend_on_the_number_of_blas_threads():
     assert results[0] == results[1]
     assert single_threaded_blas()
     assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
+
+
+def test_the_ecu_cli_refuses_torque_limits_outside_the_dbc(tmp_path, capsys):
+    text = default_vehicle_path().read_text()
+    assert "max_drive_torque_nm = 1500.0" in text
+    (tmp_path / "car.toml").write_text(
+        text.replace("max_drive_torque_nm = 1500.0", "max_drive_torque_nm = 4000.0")
+    )
+    (tmp_path / "ecu.toml").write_text('vehicle = "car.toml"\n')
+    args = ["--config", str(tmp_path / "ecu.toml"), "--interface", "virtual", "--duration", "0.1"]
+    assert ecu_main([*args, "--channel", "limits"]) == 2
+    err = capsys.readouterr().err
+    assert "vehicle torque limits [-2500, 4000] N m" in err and "[-2500, 1500]" in err

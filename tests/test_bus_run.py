@@ -16,6 +16,7 @@ import can
 import cantools
 import numpy as np
 import pytest
+from can.io.blf import FILE_HEADER_SIZE
 
 from sim_bench.bus_link import BusLink, BusOptions
 from sim_bench.buslog import FrameLog, LogFormatError
@@ -102,14 +103,15 @@ def test_dropped_torque_commands_make_the_motor_controller_fall_back(tmp_path):
     ts, bus = result.timeseries, result.summary["bus"]
     assert bus["frames_dropped_injected"] == 50
     fallback = np.flatnonzero(ts["mcu_fallback"])
-    # Last command at 9.99 s: timed out 3 periods later, at 10.02 s. Commands again from
-    # 10.50 s, but its counter jumped by 51 = 3 (mod 16) > 2: rejected, re-synchronised;
-    # then 3 good frames, valid at 10.53 s (ticks are 10 ms; 0 and 1: start-up).
-    expected = [0, 1, *range(1002, 1053)]
+    # Last command at 9.99 s: timed out 3 periods later, at 10.02 s, which makes the
+    # monitor forget the counter. Commands again from 10.50 s (the counter 51 = 3 (mod
+    # 16) on): a new sequence, valid after 3 good frames, at 10.52 s (ticks are 10 ms; 0
+    # and 1: start-up).
+    expected = [0, 1, *range(1002, 1052)]
     assert fallback.tolist() == expected
     # In fallback the MCU applies the driver's torques it computes itself.
     np.testing.assert_allclose(
-        ts["torque_nm"][1002:1053], ts["torque_driver_nm"][1002:1053], atol=0.6
+        ts["torque_nm"][1002:1052], ts["torque_driver_nm"][1002:1052], atol=0.6
     )
     assert result.summary["speed_error_max_kmh"] < 2.0
     # The MCU's status frames on the bus say so.
@@ -311,10 +313,14 @@ def test_a_stop_signal_leaves_a_complete_readable_log(tmp_path, sig):
         stderr=subprocess.PIPE,
         text=True,
     )
-    deadline = time.monotonic() + 60
-    while not (log.exists() and log.stat().st_size > 0) and time.monotonic() < deadline:
+    # Stop once the writer has put its first container after the file header, 128 KiB of
+    # frame objects (about 2,700 frames): a point in the run's own progress, where a
+    # fixed sleep would log more or fewer frames with the machine's speed. The deadline
+    # only turns a hang into a failure.
+    deadline = time.monotonic() + 300
+    while not (log.exists() and log.stat().st_size > FILE_HEADER_SIZE):
+        assert time.monotonic() < deadline and proc.poll() is None, "nothing logged"
         time.sleep(0.1)
-    time.sleep(1.0)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err

@@ -185,6 +185,26 @@ def test_run_ids_are_stable_and_follow_the_configuration(tmp_path):
         ("[campaign]\nname = 'x'\nseeds = [1]\n[[scenario]]\nfile = 'typo.toml'\n", "bogus_key"),
         ("[campaign]\nname = 'x'\nseeds = [1, 1]\n[[scenario]]\nname = 'short-dry'\n", "twice"),
         (
+            f"[campaign]\nname = 'x'\nseeds = [{2**63}]\n[[scenario]]\nname = 'short-dry'\n",
+            r"integers in 0\.\.9223372036854775807",
+        ),
+        (
+            "[campaign]\nname = 'x'\nseeds = { first = 0, count = 1000000000 }\n"
+            "[[scenario]]\nname = 'short-dry'\n",
+            r"campaign.seeds.count = 1000000000 is more than a campaign's 100000 runs",
+        ),
+        (
+            "[campaign]\nname = 'x'\nseeds = { first = 0, count = 60000 }\n"
+            "policies = ['regulated', 'passive']\n[[scenario]]\nname = 'short-dry'\n",
+            r"1 scenarios x 60000 seeds x 2 policies = 120000 runs; .* at most 100000",
+        ),
+        (
+            "[campaign]\nname = 'x'\nseeds = [1]\nduration_s = 0.01\n"
+            "[[scenario]]\nname = 'short-dry'\n",
+            r"campaign.duration_s = 0.01 must be a finite number of seconds in 0.1..3600",
+        ),
+        ("a = " + "[" * 5000 + "]" * 5000 + "\n", "not valid TOML: nested too deeply"),
+        (
             "[campaign]\nname = 'x'\nseeds = [1]\n[[scenario]]\nname = 'short-dry'\n"
             "[[scenario]]\nname = 'short-dry'\n",
             "two ..scenario.. entries",
@@ -295,6 +315,9 @@ def test_ctrl_c_keeps_the_finished_runs_and_writes_their_tables(tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130, err.decode()[-2000:]
+    # Off a terminal: a line at the start (before the first run ends) and one per run.
+    assert b"small: 4 runs to do (0 of 4 complete before)" in err
+    assert b"[1/4] " in err
     runs, _ = read_tables(out)
     statuses = runs.column("status").to_pylist()
     assert statuses.count("ok") >= 1 and "not run" in statuses

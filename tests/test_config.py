@@ -1,13 +1,17 @@
 """The ECU configuration file: defaults, keys, errors that name them, the side-file record."""
 
+import json
+
 import pytest
 
 from tval_ecu.config import (
+    MAX_PARTICLES,
     EcuConfigError,
     config_from_dict,
     config_to_dict,
     default_config,
     load_config,
+    with_particles,
     with_policy,
 )
 from tval_ecu.core.controller.tuning import TvalTuning, default_tuning_path
@@ -45,7 +49,11 @@ def test_defaults_and_a_full_file(tmp_path):
         ("[tval]\nmode = 1\n", r"unknown key \[tval\].mode"),
         ('tuning = "missing.toml"\n', "tuning: tuning file .*missing.toml' not found"),
         ("[cycle]\nperiod_ms = 0\n", r"\[cycle\].period_ms = 0 must be >= 1"),
-        ("[estimator]\nparticles = 5\n", "n_particles = 5 must be >= 10"),
+        ("[estimator]\nparticles = 5\n", r"\[estimator\].particles = 5 must be in 10\.\.1000000"),
+        (
+            "[estimator]\nparticles = 2000000000\n",
+            r"\[estimator\].particles = 2000000000 must be in 10\.\.1000000 \(at most 100 times",
+        ),
         ("extra = 1\n", "unknown entry 'extra'"),
         ("[cycle]\nspin_us = 10000\n", r"\[cycle\].spin_us = 10000 must be below the period"),
         ("[cycle]\nspin_us = -1\n", r"\[cycle\].spin_us = -1 must be >= 0"),
@@ -86,3 +94,47 @@ def test_side_file_record_round_trips_tuning_and_policy():
     del record["tuning"]["front_anticipation"]
     assert config_from_dict(record, "record").step.tuning.front_anticipation == 1.0
     assert config.step.tuning.front_anticipation == 0.75
+
+
+def test_a_record_with_infinite_torque_limits_is_refused():
+    """A side file may hold ``Infinity`` (json reads it as a float): refused by name."""
+    data = json.loads(json.dumps(config_to_dict(default_config())))
+    data["vehicle"]["max_drive_torque_nm"] = float("inf")
+    with pytest.raises(EcuConfigError, match="max_drive_torque_nm = inf must be a finite"):
+        config_from_dict(data, "run.log.ecu.json")
+
+
+def test_too_many_particles_are_refused_before_any_array_exists():
+    """2e9 particles would ask numpy for 104 GiB: refused with the limit, wherever given."""
+    assert with_particles(default_config(), MAX_PARTICLES).step.estimator.n_particles == 10**6
+    with pytest.raises(EcuConfigError, match=r"^--particles 2000000000 must be in 10\.\.1000000"):
+        with_particles(default_config(), 2_000_000_000)
+    data = config_to_dict(default_config())
+    data["estimator"]["n_particles"] = 2_000_000_000
+    with pytest.raises(EcuConfigError, match=r"^run.log.ecu.json: estimator.n_particles = 2000"):
+        config_from_dict(data, "run.log.ecu.json")
+    data["estimator"]["n_particles"] = 2e9  # a JSON number with an exponent is a float
+    with pytest.raises(EcuConfigError, match=r"n_particles = 2000000000.0 must be an integer"):
+        config_from_dict(data, "run.log.ecu.json")
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"[cycle]\nperiod_ms = 10\n# \xff\n", r"ECU configuration '.*ecu.toml' is not UTF-8 text"),
+        (bytes(range(256)), r"ECU configuration '.*ecu.toml' is not UTF-8 text"),
+        (
+            b"a = " + b"[" * 5000 + b"]" * 5000,
+            r"ECU configuration '.*ecu.toml' is not valid TOML: nested too deeply",
+        ),
+        (None, r"ECU configuration '.*ecu.toml' is a folder, not a file"),
+    ],
+)
+def test_unreadable_files_are_one_line_errors(tmp_path, content, message):
+    path = tmp_path / "ecu.toml"
+    if content is None:
+        path.mkdir()
+    else:
+        path.write_bytes(content)
+    with pytest.raises(EcuConfigError, match=message):
+        load_config(path)

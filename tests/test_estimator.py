@@ -528,7 +528,10 @@ def test_estimator_flags_reach_the_ecu_status():
     assert out.safety.stop_dist_min_m == pytest.approx(
         min(20.0**2 / (2 * 9.81 * max(d_low, 0.05)), 800.0), rel=0.01
     )
-    out, state = ecu_step(inputs(2, fl=0.0), state, params)  # stuck FL sensor
+    # FL reads 20 rad/s low: a change a wheel can make in 10 ms (so the plausibility check
+    # passes it) but far outside the filter's predictive spread (gated).
+    out, state = ecu_step(inputs(2, fl=20.0 / R - 20.0), state, params)
+    assert out.status.mode is not None and not out.status.fault_wheel_speeds
     assert out.status.est_meas_rejected and out.diag_est.meas_reject_count == 1
     out, state = ecu_step(inputs(3, surface="snow"), state, params)
     assert out.status.est_retro_reset and out.diag_est.retro_reset_count == 1

@@ -14,9 +14,11 @@ import os
 
 import can
 import hypothesis.strategies as st
+import pytest
 from hypothesis import HealthCheck, given, seed, settings
 
-from tests.helpers import DB, P, received, run_cycles, send_inputs
+from tests.helpers import DB, P, received, run_cycles, send_inputs, wheel_omega
+from tval_ecu.can.bus import data_frame
 from tval_ecu.can.e2e import apply_e2e
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime.app import EcuApp
@@ -80,9 +82,9 @@ def check_safe(commands):
         previous = torques
 
 
-def _settings(f):
+def _settings(f, examples=EXAMPLES):
     f = settings(
-        max_examples=EXAMPLES,
+        max_examples=examples,
         deadline=None,
         derandomize=SEED is None,
         suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
@@ -118,6 +120,62 @@ def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, k
             out += [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
         assert app.counters.step_errors == 0 and app.counters.encode_errors == 0
         assert app.counters.send_errors == 0
+        check_safe(out)
+    finally:
+        ecu.shutdown()
+        bench.shutdown()
+
+
+@st.composite
+def stale_frames(draw, name):
+    """An intact frame of ``name`` whose counter repeats or lags the genuine one's (0..-7),
+    with random values inside the DBC ranges (a replay, or a forged takeover)."""
+    codec = DB[name]
+    lag = draw(st.integers(0, 7))
+    values = {}
+    for s in codec.spec.data_signals:
+        if s.choices and s.name == "SURFACE_STATE":
+            values[s.name] = draw(st.sampled_from(["dry", "rain", "snow"]))
+        else:
+            x = draw(st.floats(s.minimum, s.maximum, allow_nan=False))
+            values[s.name] = round(x) if s.length == 1 else x
+    return lag, values
+
+
+def _stale_settings(f):
+    return _settings(f, max(EXAMPLES // 5, 1))  # each example warms a whole ECU up
+
+
+@_stale_settings
+@given(data=st.data(), cycles=st.integers(1, 12))
+def test_stale_and_repeated_frames_are_never_taken_whatever_they_carry(data, cycles):
+    """After every genuine frame, any number of intact frames whose counters repeat it or
+    lag it by up to 7 (the stale pair c-1, c among them): the monitor keeps the genuine
+    content, and every command stays safe."""
+    ecu = can.Bus(interface="virtual", channel="fuzz-stale", preserve_timestamps=True)
+    bench = can.Bus(interface="virtual", channel="fuzz-stale", preserve_timestamps=True)
+    try:
+        app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
+        counters: dict[str, int] = {}
+        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
+        out = [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
+        for j in range(cycles):
+            k = WARM_CYCLES + j
+            send_inputs(bench, k, counters)
+            for name in ("WHEEL_SPEEDS", "DRIVER_DEMAND"):
+                codec = DB[name]
+                last = (counters[name] - 1) % 16
+                for lag, values in data.draw(st.lists(stale_frames(name), max_size=3)):
+                    payload = codec.encode(values, (last - lag) % 16)
+                    bench.send(data_frame(codec.spec.frame_id, payload, k * P))
+            app.cycle(k * P)
+            out += [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]
+            wheels = app.monitor.by_name["WHEEL_SPEEDS"].signals
+            driver = app.monitor.by_name["DRIVER_DEMAND"].signals
+            assert wheels is not None and driver is not None
+            assert all(w == pytest.approx(wheel_omega(k), abs=1e-9) for w in wheels.values())
+            assert driver["ACCEL_REQUEST"] == 0.5 and driver["BRAKE_PEDAL_PRESSED"] == 0
+        assert app.counters.step_errors == 0 and app.counters.encode_errors == 0
         check_safe(out)
     finally:
         ecu.shutdown()

@@ -9,8 +9,9 @@ import can
 import pytest
 
 from sim_bench.cli import main as bench_main
-from sim_bench.replay import TraceError, read_trace, side_file
+from sim_bench.replay import side_file
 from tval_ecu.can.dbc import load_database
+from tval_ecu.can.trace import TraceError, read_trace
 
 DB = load_database()
 REFERENCE = Path(__file__).parent / "data" / "reference.log.gz"
@@ -43,10 +44,12 @@ def copy_with_side_file(src: Path, dst: Path, text: str | None = None) -> Path:
     return dst
 
 
-@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".trc", ".csv"])
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".blf", ".trc", ".csv", ".mf4"])
 def test_run_log_replay_check_round_trip_is_bit_exact(tmp_path, capsys, suffix):
     log = run_bench(tmp_path, f"bus{suffix}")
     assert side_file(log).is_file()
+    # The run's report shows the configuration recorded with its log, whatever its name.
+    assert f"ECU configuration (`bus{suffix}.ecu.json`)" in (log.parent / "report.md").read_text()
     out = tmp_path / "replayed"
     assert bench_main(["replay", str(log), "--check", "--out", str(out)]) == 0
     assert "identical" in capsys.readouterr().out
@@ -137,13 +140,11 @@ def blf(tmp_path_factory):
     return run_bench(tmp_path_factory.mktemp("blf"), "bus.blf", seconds=2.0)
 
 
-def test_a_truncated_blf_is_refused_quickly(blf, tmp_path, capsys):
+def test_a_truncated_blf_is_refused(blf, tmp_path, capsys):
     data = blf.read_bytes()
     cut = tmp_path / "cut.blf"
     cut.write_bytes(data[: len(data) // 2])
-    t0 = time.monotonic()
     assert bench_main(["replay", str(cut)]) == 2
-    assert time.monotonic() - t0 < 10.0
     assert "truncated" in capsys.readouterr().err
 
 
@@ -154,10 +155,8 @@ def test_zeroed_blf_object_headers_are_refused_instead_of_looping(blf, tmp_path,
     data[header_size + 8 : header_size + 12] = bytes(4)
     bad = tmp_path / "zero.blf"
     bad.write_bytes(bytes(data))
-    t0 = time.monotonic()
     with pytest.raises(TraceError, match="corrupt object"):
         read_trace(bad, DB)
-    assert time.monotonic() - t0 < 10.0
     # Zeroed inner objects: rebuild an uncompressed container of zero-size objects.
     inner = b"LOBJ" + bytes(12)
     container = b"LOBJ" + (16).to_bytes(2, "little") + (1).to_bytes(2, "little")

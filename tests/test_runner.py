@@ -1,5 +1,7 @@
 import dataclasses
+import io
 import json
+import re
 
 import numpy as np
 import pytest
@@ -141,3 +143,28 @@ def test_cli_refuses_a_bad_scenario(tmp_path, capsys):
     assert bench_main(["run", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "'mud' is not a built-in surface" in capsys.readouterr().err
     assert not (tmp_path / "o").exists()
+
+
+def test_progress_lines_mark_each_tenth_of_the_simulated_time():
+    """Off a terminal (a pipe, CI) a run prints a plain line at each tenth of its ticks,
+    from the simulated time: the same lines on any machine but for their wall time."""
+    stream = io.StringIO()
+    scenario = dataclasses.replace(load_scenario("short-dry"), duration_s=1.0)
+    run_offline(scenario, progress_lines=stream)
+    lines = stream.getvalue().splitlines()
+    assert [re.sub(r", [0-9.]+ s wall\)$", ")", line) for line in lines] == [
+        f"short-dry: {10 * i:3d} % ({i / 10:.1f} of 1.0 s simulated)" for i in range(1, 11)
+    ]
+    # Fewer ticks than lines: one line a tick, never two for the same tick.
+    stream = io.StringIO()
+    run_offline(dataclasses.replace(scenario, duration_s=0.05), progress_lines=stream)
+    assert len(stream.getvalue().splitlines()) == 5
+
+
+def test_cli_prints_progress_lines_when_stderr_is_not_a_terminal(tmp_path, capsys):
+    args = ["run", "--scenario", "short-dry", "--ecu", "none", "--duration", "1", "--no-plots"]
+    assert bench_main([*args, "--out", str(tmp_path / "a")]) == 0
+    err = capsys.readouterr().err  # pytest's capture is not a terminal
+    assert err.count("s simulated") == 10 and "100 % (1.0 of 1.0 s simulated" in err
+    assert bench_main([*args, "--out", str(tmp_path / "b"), "--quiet"]) == 0
+    assert capsys.readouterr().err == ""

@@ -2,7 +2,15 @@ import textwrap
 
 import pytest
 
-from sim_bench.scenario import ScenarioError, builtin_scenarios, load_scenario
+from sim_bench.scenario import (
+    MAX_DURATION_S,
+    MIN_DURATION_S,
+    ScenarioError,
+    builtin_scenarios,
+    check_duration_s,
+    check_seed,
+    load_scenario,
+)
 
 GOOD = """
 name = "t"
@@ -114,7 +122,21 @@ def test_vehicle_override(tmp_path):
             ('name = "dry"', 'name = "ice"'),
             r"surface\[0\].D = 0.1 \(surface 'ice'\) is outside .* allow_outside_prior",
         ),
-        (("seed = 1", "seed = -3"), "seed = -3 must be an integer >= 0"),
+        (("seed = 1", "seed = -3"), r"seed = -3 must be an integer in 0\.\.9223372036854775807"),
+        (
+            ("seed = 1", f"seed = {2**63}"),
+            r"seed = 9223372036854775808 must be an integer in 0\.\.",
+        ),
+        (
+            ("seed = 1", "seed = 1\nduration_s = 0.05"),
+            r"s.toml: duration_s = 0.05 must be a finite number of seconds in 0.1..3600",
+        ),
+        (("seed = 1", "seed = 1\nduration_s = inf"), r"duration_s = inf must be a finite number"),
+        (("seed = 1", "seed = 1\nduration_s = 3600.5"), r"duration_s = 3600.5 must be .* an hour"),
+        (
+            ('name = "dry"', 'name = "dry"\nrain_sensor_delay_s = 1e300'),
+            r"surface\[0\].rain_sensor_delay_s = 1e\+300 must be in 0..3600 s",
+        ),
         (
             ("seed = 1", "seed = 1\nduration_s = 100.0"),
             r"surface\[1\].t_s = 120.0 is not before the end",
@@ -201,7 +223,9 @@ def test_faults_are_read_with_their_parameters(tmp_path):
         (("rate = 0.5", "jump = 3"), r"unknown key 'jump' for kind 'drop'; allowed: kind"),
         (('target = "WHEEL_SPEEDS"', 'target = "MCU_STATUS"'), "kind 'drop' acts on"),
         (("start_s = 5.0\n", ""), r"fault\[0\].start_s is missing"),
-        (("duration_s = 0.5", "duration_s = 0.0"), r"duration_s = 0.0 must be > 0"),
+        (("duration_s = 0.5", "duration_s = 0.0"), r"duration_s = 0.0 must be in \(0, 3600\] s"),
+        (("duration_s = 0.5", "duration_s = 1e300"), r"duration_s = 1e\+300 must be in \(0, 3600"),
+        (("start_s = 5.0", "start_s = -1.0"), r"fault\[0\].start_s = -1.0 must be in 0..3600 s"),
         (("start_s = 5.0", "start_s = 500.0"), r"fault\[0\].start_s = 500.0 is not before"),
     ],
 )
@@ -224,3 +248,27 @@ def test_faults_that_need_the_dbc_are_checked_when_the_bench_starts(tmp_path):
     scenario = load_scenario(write(tmp_path, GOOD + bad))
     with pytest.raises(BenchSetupError, match="signal = 'NO_SUCH' is not in WHEEL_SPEEDS"):
         run_on_bus(scenario, BusOptions())
+
+
+def test_duration_and_seed_limits_name_the_option_and_the_range():
+    assert check_duration_s(MIN_DURATION_S, "--duration") == 0.1
+    assert check_duration_s(MAX_DURATION_S, "--duration") == 3600.0
+    for bad in (0.0, 0.099, -1.0, 3600.1, float("inf"), float("nan"), 1e300):
+        with pytest.raises(ScenarioError, match=r"^--duration .* must be a finite number"):
+            check_duration_s(bad, "--duration")
+    with pytest.raises(ScenarioError, match="--duration '1' must be a number of seconds"):
+        check_duration_s("1", "--duration")
+    assert check_seed(0, "--seed") == 0 and check_seed(2**63 - 1, "--seed") == 2**63 - 1
+    for bad_seed in (-1, 2**63, True, 1.5):
+        with pytest.raises(ScenarioError, match=r"^--seed .* must be an integer in 0\.\."):
+            check_seed(bad_seed, "--seed")
+
+
+def test_unparseable_scenario_files_are_one_line_errors(tmp_path):
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ScenarioError, match=r"deep.toml: not valid TOML: nested too deeply"):
+        load_scenario(deep)
+    tiny = GOOD + "\n[sensors]\ngnss_rate_hz = 1e-300\n"
+    with pytest.raises(ScenarioError, match=r"gnss_rate_hz = 1e-300 Hz gives a period of inf"):
+        load_scenario(write(tmp_path, tiny))

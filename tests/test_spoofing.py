@@ -49,7 +49,11 @@ def frame(data, k):
 
 def test_wrong_crc_or_counter_never_changes_a_torque():
     clean, _ = run(set(), None)
-    spoof_at = set(range(30, 70, 3))
+    # One spoof every 4 cycles: at most 2 rejected among any 10 frames, below both
+    # debounce rules, so the genuine stream goes on valid (a denser stream of bad frames
+    # is an intermittent fault and makes the message invalid: the fault matrix's
+    # intermittent_crc and stale_pair).
+    spoof_at = set(range(30, 70, 4))
 
     def bad_crc(counter, k):
         data = bytearray(DEMAND.encode(SPOOF, (counter + 1) % 16))

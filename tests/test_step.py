@@ -1,5 +1,6 @@
 import copy
 import dataclasses
+import itertools
 
 import numpy as np
 import pytest
@@ -21,15 +22,12 @@ from tval_ecu.core.messages import (
     TvalSafety,
     WheelSpeeds,
 )
+from tval_ecu.core.plausibility import FROZEN_REPEATS
 from tval_ecu.core.step import (
-    FROZEN_RECOVER_FRAMES,
-    FROZEN_REPEATS,
     EcuParams,
     EcuState,
-    FrozenCheck,
     applied_torques,
     ecu_step,
-    frozen_check,
     mcu_fallback,
 )
 from tval_ecu.vehicle import load_vehicle
@@ -274,37 +272,6 @@ def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
     assert not out.status.req_active and new.tval.count == 0
 
 
-def test_frozen_wheel_speeds_are_invalid_until_they_move_again():
-    """A stuck sensor or gateway sends intact frames: the check marks WHEEL_SPEEDS frozen
-    after FROZEN_REPEATS (2) exact repeats of all four values in fresh frames while the
-    car moves, not at rest, not on a stale (not fresh) cycle, and clears it after
-    FROZEN_RECOVER_FRAMES (3) changed frames in a row."""
-    radius = VEHICLE.radius_m
-
-    def feed(values, check=None, fresh=True):
-        check = check or FrozenCheck()
-        statuses = []
-        for omega in values:
-            ws = Received(WheelSpeeds((omega, omega, omega, omega)), OK, fresh)
-            out, check = frozen_check(ws, check, radius)
-            statuses.append(out.status)
-        return statuses, check
-
-    # The first frame, then FROZEN_REPEATS repeats: frozen at the last of them.
-    statuses, check = feed([20.0] * (FROZEN_REPEATS + 1))
-    assert statuses[:-1] == [OK] * FROZEN_REPEATS and statuses[-1] is RxStatus.FROZEN
-    # Changing again: frozen until the FROZEN_RECOVER_FRAMES-th changed frame.
-    moving = [20.0 + 0.025 * (i + 1) for i in range(FROZEN_RECOVER_FRAMES)]
-    statuses, _ = feed(moving, check)
-    assert statuses == [RxStatus.FROZEN] * (FROZEN_RECOVER_FRAMES - 1) + [OK]
-    # A single changed frame among the repeats does not recover it.
-    statuses, _ = feed([20.1, 20.1, 20.1], check)
-    assert statuses == [RxStatus.FROZEN] * 3
-    # At rest (wheel speeds x R below 1 m/s) repeats are normal; stale cycles do not count.
-    assert feed([0.5] * 10)[0] == [OK] * 10
-    assert feed([20.0] * 10, fresh=False)[0] == [OK] * 10
-
-
 def test_frozen_wheel_speeds_hand_tval_back_and_show_as_a_wheel_speed_fault():
     """In the step, frozen wheel speeds count as invalid: FAULT_WHEEL_SPEEDS, TVAL's
     request cleared, and the arbiter's hold and ramp to the driver's torques."""
@@ -324,3 +291,112 @@ def test_frozen_wheel_speeds_hand_tval_back_and_show_as_a_wheel_speed_fault():
     assert out is not None
     assert out.status.fault_wheel_speeds and out.status.blend_weight == 0.0
     assert out.status.mode is Mode.FALLBACK_HOLD and state.tval.count == 0
+
+
+def _learning_state(params):
+    """A state after 60 cycles with the estimator running and TVAL at full weight."""
+    state = EcuState.initial(params)
+    for k in range(60):
+        _, state = ecu_step(inputs(k, 0.5, fresh=True), state, params)
+    return dataclasses.replace(state, tval=TvalState(count=100, energy_on=True))
+
+
+SMALL = dataclasses.replace(
+    PARAMS, estimator=dataclasses.replace(PARAMS.estimator, n_particles=200)
+)
+
+
+def with_driver(inp, accel, brake):
+    demand = DriverDemand(accel, True, brake, accel > 0 and not brake, 10.0)
+    return dataclasses.replace(inp, driver=Received(demand, OK, True))
+
+
+def test_a_pressed_brake_hands_tval_back_at_once_and_requests_no_drive_torque():
+    """Brake pressed with a +6 m/s^2 request: BRAKE_OVERRIDE, w1 = 0 and the request off
+    in the same cycle, and the drive torque cut at the motor's rate to zero, never
+    raised; without the brake the same request drives."""
+    state = _learning_state(SMALL)
+    prev = state.torque_nm
+    braked, free = state, copy.deepcopy(state)  # (the filter is changed in place)
+    for k in range(60, 80):
+        out, braked = ecu_step(with_driver(inputs(k, fresh=True), 6.0, True), braked, SMALL)
+        assert out.status.brake_override and out.status.blend_weight == 0.0
+        assert not out.status.req_active and braked.tval.count == 0
+        torque = out.torque_cmd.torque_nm
+        for now, before in zip(torque, prev, strict=True):
+            assert now <= max(before, 0.0) + 1e-9  # no wheel is driven harder
+            assert abs(now - before) <= RATE + 1e-9
+        prev = torque
+        out_free, free = ecu_step(with_driver(inputs(k, fresh=True), 6.0, False), free, SMALL)
+        assert not out_free.status.brake_override
+    assert braked.torque_nm == (0.0, 0.0, 0.0, 0.0)
+    assert min(free.torque_nm) > 0.0
+    # Braking with the pedal still brakes: the driver's negative torques pass.
+    for k in range(80, 100):
+        out, braked = ecu_step(with_driver(inputs(k, fresh=True), -3.0, True), braked, SMALL)
+    assert braked.torque_nm == pytest.approx(drv(-3.0))
+
+
+def test_one_implausible_wheel_never_turns_the_drivers_demand_into_the_opposite_torque():
+    """A single wheel at 190 rad/s in valid frames for 0.8 s: FAULT_WHEEL_SPEEDS on every
+    cycle, TVAL handed back, and no torque below what the driver asks (all positive)."""
+    state = _learning_state(SMALL)
+    driver = drv(0.5)
+    for k in range(60, 140):
+        inp = inputs(k, 0.5, fresh=True)
+        w = inp.wheel_speeds.message.omega_rad_s
+        bad = Received(WheelSpeeds((w[0], w[1], 190.0, w[3])), OK, True)
+        out, state = ecu_step(dataclasses.replace(inp, wheel_speeds=bad), state, SMALL)
+        assert out.status.fault_wheel_speeds and out.status.blend_weight == 0.0
+        assert out.status.mode in (Mode.FALLBACK_HOLD, Mode.FALLBACK_RAMP, Mode.DRIVER_ONLY)
+        assert sum(out.torque_cmd.torque_nm) >= 0.0
+    assert state.torque_nm == pytest.approx(driver)
+    # The wheel agrees with the others again: valid after three frames (the first back
+    # is a jump itself).
+    statuses = []
+    for k in range(140, 145):
+        out, state = ecu_step(inputs(k, 0.5, fresh=True), state, SMALL)
+        statuses.append(out.status.fault_wheel_speeds)
+    assert statuses == [True, True, True, False, False]
+
+
+def test_rain_light_at_sna_is_a_rain_light_fault():
+    sna = dataclasses.replace(inputs(0), rain_light=Received(RainLight(None, 0.0), OK, True))
+    out, _ = ecu_step(sna, EcuState(), PARAMS)
+    assert out.status.fault_rain_light
+    out, _ = ecu_step(inputs(0), EcuState(), PARAMS)
+    assert not out.status.fault_rain_light
+
+
+def test_a_withheld_frame_shows_fault_tx_for_a_second_and_hands_tval_back():
+    """One encode failure: FAULT_TX and TVAL's request off for EVENT_FLAG_NS (1 s), so w1
+    ramps down even if the frames fail only every other cycle."""
+    state = _learning_state(SMALL)
+    weights, flags = [], []
+    for k in range(60, 200):
+        health = RuntimeHealth(0, 0, False, 0, k % 2 == 0 and k < 100)
+        inp = dataclasses.replace(inputs(k, 0.5, fresh=True), health=health)
+        out, state = ecu_step(inp, state, SMALL)
+        weights.append(out.status.blend_weight)
+        flags.append(out.status.fault_tx)
+        assert not out.status.req_active or not out.status.fault_tx
+    last_failure = 98 - 60  # index of the last failing cycle (k = 98)
+    assert all(flags[: last_failure + 100]) and not any(flags[last_failure + 100 :])
+    assert all(b <= a for a, b in itertools.pairwise(weights[: last_failure + 100]))
+
+
+def test_the_brake_forbids_drive_torque_in_the_fallback_modes_too():
+    """A sensor fault holds the last (driving) torques; the brake pedal pressed meanwhile
+    brings every wheel down to zero drive at the motor's rate, held or ramped."""
+    state = synced_state(accel=1.0)
+    prev = state.torque_nm
+    assert max(prev) > RATE  # driving
+    modes = set()
+    for k in range(100, 130):
+        inp = with_driver(inputs(k, wheels=RxStatus.TIMEOUT), 1.0, True)
+        out, state = ecu_step(inp, state, PARAMS)
+        modes.add(out.status.mode)
+        for now, before in zip(out.torque_cmd.torque_nm, prev, strict=True):
+            assert now <= max(before, 0.0) and (before - now) <= RATE + 1e-9
+        prev = out.torque_cmd.torque_nm
+    assert Mode.FALLBACK_HOLD in modes and max(prev) <= 0.0

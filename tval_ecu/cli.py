@@ -3,7 +3,9 @@
 ``tval-ecu --interface socketcan --channel vcan0`` runs the ECU in real time on the
 wall clock until Ctrl-C, SIGTERM or ``--duration``; ``tval-ecu params`` prints the vehicle
 data it would use; ``tval-ecu timing`` times the real cycle per stage on a recorded trace.
-Exit codes: 0 done, 2 bad configuration, DBC or trace, 3 bus not available.
+Exit codes: 0 done, 2 bad input (configuration, DBC, trace, option values, output
+paths: one line ``tval-ecu: error: ...`` naming it, before anything runs), 3 bus not
+available, 141 stdout's reader went away (``tval-ecu params | head``: no traceback).
 """
 
 from __future__ import annotations
@@ -11,15 +13,16 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import signal
+import math
 import sys
 import threading
 from collections.abc import Sequence
 from pathlib import Path
-from types import FrameType
 
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
+from tval_ecu.can.trace import DEFAULT_MAX_GAP_S, TraceError, read_trace, skipped_text
+from tval_ecu.cli_args import ArgumentError, check_output_file, quiet_broken_pipe, stop_on_signals
 from tval_ecu.config import (
     EcuConfigError,
     load_config,
@@ -30,14 +33,13 @@ from tval_ecu.config import (
 )
 from tval_ecu.core.controller.tval import POLICY_NAMES
 from tval_ecu.core.prior import PRIOR_BOX
-from tval_ecu.runtime.app import EcuSetupError
+from tval_ecu.runtime.app import EcuSetupError, check_torque_limits
 from tval_ecu.runtime.realtime import run_ecu_realtime
 from tval_ecu.runtime.timing import (
     DEFAULT_WARMUP,
     TimingError,
     builtin_trace_path,
     format_report,
-    read_inputs,
     run_timing,
     timing_report,
 )
@@ -109,6 +111,13 @@ def _parser() -> argparse.ArgumentParser:
         help="CAN log whose ECU inputs drive the cycle (default: built-in eudc-mixed, 100 s)",
     )
     timing.add_argument(
+        "--max-gap-s",
+        type=float,
+        default=DEFAULT_MAX_GAP_S,
+        help=f"longest time allowed between two frames of the trace (default: "
+        f"{DEFAULT_MAX_GAP_S:g} s; a longer gap is refused, not cycled through)",
+    )
+    timing.add_argument(
         "--cycles", type=int, default=None, help="cycles measured (default: the whole trace)"
     )
     timing.add_argument(
@@ -139,21 +148,26 @@ def _timing(args: argparse.Namespace) -> int:
             raise TimingError(f"--warmup {args.warmup} must be >= 0")
         if args.repeat < 1:
             raise TimingError(f"--repeat {args.repeat} must be >= 1")
+        if args.json is not None:
+            check_output_file(args.json, "--json", parents_created=False)
         config = with_rate(with_particles(load_config(args.config), particles), args.rate_hz)
         if args.tval_policy is not None:
             config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
         db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
-        trace = args.trace if args.trace is not None else builtin_trace_path()
-        frames = read_inputs(trace, db)
+        trace_path = args.trace if args.trace is not None else builtin_trace_path()
+        trace = read_trace(trace_path, db, max_gap_s=args.max_gap_s)
+        if trace.skipped_lines:
+            print(f"tval-ecu: warning: {skipped_text(trace)}", file=sys.stderr)
         results = [
-            run_timing(db, config, frames, args.cycles, args.warmup, args.realtime)
+            run_timing(db, config, trace, args.cycles, args.warmup, args.realtime)
             for _ in range(args.repeat)
         ]
-    except (EcuConfigError, DbcError, TimingError, EcuSetupError) as exc:
+    except (EcuConfigError, DbcError, TimingError, TraceError, EcuSetupError, ArgumentError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
     report = timing_report(results)
-    report["trace"] = str(trace)
+    report["trace"] = str(trace_path)
+    report["trace_skipped_lines"] = trace.skipped_lines
     print(format_report(report))
     if args.json is not None:
         args.json.write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
@@ -181,40 +195,82 @@ def _params(vehicle_path: Path | None) -> int:
     return 0
 
 
+def check_duration(duration_s: float, period_ns: int) -> int:
+    """``--duration`` in whole nanoseconds: finite, at least one ECU period.
+
+    Parameters
+    ----------
+    duration_s
+        The duration given (s).
+    period_ns
+        The ECU's period (ns); the ECU runs ``duration // period`` cycles.
+
+    Returns
+    -------
+    int
+        The duration (ns).
+
+    Raises
+    ------
+    ArgumentError
+        Not finite (inf, nan, or too large for the nanosecond clock), or shorter than one
+        period (no cycle would run).
+    """
+    duration_ns = duration_s * NS_PER_S
+    if not math.isfinite(duration_ns):
+        raise ArgumentError(f"--duration {duration_s!r} must be a finite number of seconds")
+    if duration_ns < period_ns:
+        raise ArgumentError(
+            f"--duration {duration_s!r} must be at least one ECU period "
+            f"({period_ns / NS_PER_S:g} s): the ECU runs duration // period cycles"
+        )
+    return round(duration_ns)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the process exit code."""
+    """Entry point; returns the process exit code (module docstring)."""
+    try:
+        return _main(argv)
+    except BrokenPipeError:
+        return quiet_broken_pipe()
+
+
+def _main(argv: Sequence[str] | None) -> int:
     args = _parser().parse_args(argv)
     if args.command == "params":
         return _params(args.vehicle)
     if args.command == "timing":
         return _timing(args)
-    if args.duration is not None and not args.duration > 0:
-        print("tval-ecu: error: --duration must be > 0", file=sys.stderr)
-        return 2
     try:
         config = with_particles(load_config(args.config), args.particles)
         if args.tval_policy is not None:
             config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
+        duration_ns = (
+            None if args.duration is None else check_duration(args.duration, config.period_ns)
+        )
         db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
-    except (EcuConfigError, DbcError) as exc:
+        check_torque_limits(db, config)  # before the bus is opened
+    except (EcuConfigError, DbcError, ArgumentError, EcuSetupError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
 
     stop = threading.Event()
 
-    def _on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
+    def _running() -> None:
+        # Once the bus is open and the ECU built: a bus that cannot be opened gives its one
+        # error line only.
+        print(
+            f"tval-ecu: running on {args.interface}:{args.channel}, period "
+            f"{config.period_ns / 1e6:g} ms (Ctrl-C to stop)",
+            file=sys.stderr,
+            flush=True,
+        )
 
-    signal.signal(signal.SIGTERM, _on_signal)
-    signal.signal(signal.SIGINT, _on_signal)
-    duration_ns = None if args.duration is None else round(args.duration * NS_PER_S)
-    print(
-        f"tval-ecu: running on {args.interface}:{args.channel}, period "
-        f"{config.period_ns / 1e6:g} ms (Ctrl-C to stop)",
-        file=sys.stderr,
-    )
     try:
-        result = run_ecu_realtime(db, config, args.interface, args.channel, stop, duration_ns)
+        with stop_on_signals(stop):
+            result = run_ecu_realtime(
+                db, config, args.interface, args.channel, stop, duration_ns, on_ready=_running
+            )
     except BusOpenError as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 3

@@ -26,9 +26,12 @@ Tables and keys (defaults in brackets)::
     max_counter_delta = 2               # alive-counter step accepted (1 = no frame lost)
     errors_to_invalid = 2               # rejected frames in a row that invalidate
     frames_to_recover = 3               # accepted frames in a row that re-validate
+    resync_frames = 3                   # frames in sequence that follow a counter jump
+    error_window = 10                   # frames in the error-rate window
+    errors_in_window = 3                # rejected frames in that window that invalidate
 
     [estimator]
-    particles = 10000                   # N (tval-ecu/tval-bench --particles overrides)
+    particles = 10000                   # N, 10..1000000 (--particles overrides)
     seed = 0                            # seed of the filter's numpy Generator
     resample_threshold = 0.5            # K_o: resample when N_eff < K_o N
     process_sd_v_m_s = 0.01             # process noise per step on v
@@ -49,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from tval_ecu.can.monitor import MonitorParams
+from tval_ecu.cli_args import named_value
 from tval_ecu.core.controller.tuning import TuningError, TvalTuning, load_tuning
 from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.estimator.filter import EstimatorParams
@@ -58,6 +62,40 @@ from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
 
 NS_PER_MS = 1_000_000
 NS_PER_S = 1_000_000_000
+
+#: The fewest particles the filter runs with (:class:`EstimatorParams` refuses fewer).
+MIN_PARTICLES = 10
+#: The most particles a configuration may ask for: 100 times the default 10,000. The
+#: filter's memory and cycle time grow in proportion to N (its (7, N) float64 state alone
+#: is 56 MB at this size), so more is a typing error, not a setting: it is refused (in a
+#: file, a ``LOG.ecu.json`` record or ``--particles``) before any array is allocated.
+MAX_PARTICLES = 1_000_000
+
+
+def check_particles(value: object, where: str) -> int:
+    """A particle count within the estimator's range, else :class:`EcuConfigError`.
+
+    Parameters
+    ----------
+    value
+        The count as given (an int; anything else is refused).
+    where
+        The setting, for the message (``"--particles"``, ``"FILE: [estimator].particles"``).
+
+    Returns
+    -------
+    int
+        ``value``, checked to be in ``MIN_PARTICLES..MAX_PARTICLES``.
+    """
+    given = named_value(where, value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise EcuConfigError(f"{given} must be an integer")
+    if not MIN_PARTICLES <= value <= MAX_PARTICLES:
+        raise EcuConfigError(
+            f"{given} must be in {MIN_PARTICLES}..{MAX_PARTICLES} (at most 100 times the "
+            "default 10000: the filter's memory and cycle time grow with it)"
+        )
+    return value
 
 
 class EcuConfigError(ValueError):
@@ -102,7 +140,15 @@ _KEYS: dict[str, tuple[str, ...]] = {
         "overrun_recover_cycles",
     ),
     "fallback": ("hold_ms", "ramp_nm_s"),
-    "monitor": ("timeout_periods", "max_counter_delta", "errors_to_invalid", "frames_to_recover"),
+    "monitor": (
+        "timeout_periods",
+        "max_counter_delta",
+        "errors_to_invalid",
+        "frames_to_recover",
+        "resync_frames",
+        "error_window",
+        "errors_in_window",
+    ),
     "estimator": (
         "particles",
         "seed",
@@ -175,6 +221,8 @@ def parse_config(data: Mapping[str, Any], base_dir: Path, where: str) -> EcuConf
     for key in ("particles", "seed", "reinit_after_steps"):
         if key in est:
             est_values[key] = _int(est[key], f"{where}: [estimator].{key}", 0)
+    if "particles" in est_values:
+        check_particles(est_values["particles"], f"{where}: [estimator].particles")
     for key in ("resample_threshold", "process_sd_v_m_s", "process_sd_omega_rad_s", "gate_sigma"):
         if key in est:
             value = est[key]
@@ -232,6 +280,7 @@ def with_particles(config: EcuConfig, n_particles: int | None) -> EcuConfig:
     """``config`` with another particle count (``--particles``); unchanged for None."""
     if n_particles is None:
         return config
+    check_particles(n_particles, "--particles")
     try:
         estimator = dataclasses.replace(config.step.estimator, n_particles=n_particles)
     except ValueError as exc:
@@ -310,6 +359,10 @@ def config_to_dict(config: EcuConfig) -> dict[str, Any]:
 
 def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
     """The inverse of :func:`config_to_dict`; a bad entry raises :class:`EcuConfigError`."""
+    estimator_record = data.get("estimator") if isinstance(data, Mapping) else None
+    if isinstance(estimator_record, Mapping) and "n_particles" in estimator_record:
+        # Before the filter's arrays exist: a record's count is checked like a file's.
+        check_particles(estimator_record["n_particles"], f"{where}: estimator.n_particles")
     try:
         step = EcuParams(
             vehicle=VehicleParams(**data["vehicle"]),

@@ -106,6 +106,10 @@ class VehicleParams:
             "air_density_kg_m3",
             "drag_area_m2",
         )
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name != "label" and not (isinstance(value, int | float) and math.isfinite(value)):
+                raise VehicleConfigError(f"{where}.{f.name} = {value!r} must be a finite number")
         for name in positive:
             if not getattr(self, name) > 0.0:
                 raise VehicleConfigError(f"{where}.{name} = {getattr(self, name)} must be > 0")

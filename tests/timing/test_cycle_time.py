@@ -1,6 +1,7 @@
 """The measured cycle (``tval-ecu timing``): the stage stamps, the report, its errors, a
 generous regression check, and the budget itself under ``-m timing_strict``."""
 
+import gzip
 import json
 from pathlib import Path
 
@@ -8,6 +9,7 @@ import numpy as np
 import pytest
 
 from tval_ecu.can.dbc import load_database
+from tval_ecu.can.trace import read_trace
 from tval_ecu.cli import main as ecu_main
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime import app as app_module
@@ -17,7 +19,6 @@ from tval_ecu.runtime.timing import (
     TimingError,
     TimingResult,
     builtin_trace_path,
-    read_inputs,
     run_timing,
     timing_report,
 )
@@ -28,9 +29,9 @@ STAT_KEYS = {"p50_us", "p99_us", "p999_us", "max_us"}
 
 
 def test_the_builtin_trace_has_surface_changes_and_active_learning():
-    frames = read_inputs(builtin_trace_path(), DB)
-    assert len(frames) == 32_000 and frames[-1].timestamp < 100.0
-    assert {m.arbitration_id for m in frames} <= DB.ids_received_by("TVAL_ECU")
+    frames = read_trace(builtin_trace_path(), DB).frames
+    assert len(frames) == 32_000 and frames.t_ns[-1] < 100e9
+    assert set(frames.can_id.tolist()) <= DB.ids_received_by("TVAL_ECU")
 
 
 def test_stages_add_up_to_the_cycle_and_the_json_has_the_issues_keys(tmp_path, capsys):
@@ -51,7 +52,7 @@ def test_stages_add_up_to_the_cycle_and_the_json_has_the_issues_keys(tmp_path, c
 
 def test_the_sample_holds_active_learning_and_resampling():
     config = with_particles(default_config(), 300)
-    result = run_timing(DB, config, read_inputs(REFERENCE, DB), cycles=2000, warmup=0)
+    result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=2000, warmup=0)
     assert result.stage_ns.shape == (2000, len(STAGES))
     assert np.all(result.stage_ns >= 0)
     assert result.active_cycles > 100 and result.resamples > 10
@@ -63,7 +64,7 @@ def test_a_step_that_raises_is_timed_as_a_whole(monkeypatch):
 
     monkeypatch.setattr(app_module, "ecu_step", broken)
     config = with_particles(default_config(), 300)
-    result = run_timing(DB, config, read_inputs(REFERENCE, DB), cycles=20, warmup=5)
+    result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=20, warmup=5)
     assert result.stage_ns.shape == (20, len(STAGES)) and np.all(result.stage_ns >= 0)
     assert np.all(result.stage_ns[:, STAGES.index("encode")] < 1_000_000)
 
@@ -118,23 +119,38 @@ def test_bad_traces_and_rates_are_refused_with_the_reason(tmp_path, capsys):
     bad = tmp_path / "bad.log"
     bad.write_text("this is no candump line\n")
     assert ecu_main(["timing", "--trace", str(bad)]) == 2
-    assert "not a readable CAN log" in capsys.readouterr().err
+    assert "line 1 is not a candump frame" in capsys.readouterr().err
     assert ecu_main(["timing", "--trace", str(tmp_path / "none.log")]) == 2
-    assert "not found" in capsys.readouterr().err
+    assert "no such file" in capsys.readouterr().err
     assert ecu_main(["timing", "--trace", str(REFERENCE), "--rate-hz", "30"]) == 2
     assert "whole number of ns" in capsys.readouterr().err
     assert ecu_main(["timing", "--trace", str(REFERENCE), "--rate-hz", "50"]) == 2
     assert "not a multiple of the ECU period" in capsys.readouterr().err
-    frames = read_inputs(REFERENCE, DB)[:50]
+    short = tmp_path / "short.log"
+    short.write_text(
+        "".join(gzip.decompress(REFERENCE.read_bytes()).decode().splitlines(True)[:200])
+    )
     with pytest.raises(TimingError, match="warm-up"):
-        run_timing(DB, with_particles(default_config(), 300), frames, warmup=200)
+        run_timing(DB, with_particles(default_config(), 300), read_trace(short, DB), warmup=200)
 
 
-def test_p99_stays_below_the_period_at_a_small_configuration():
+@pytest.mark.timing_strict
+def test_p99_cpu_time_stays_below_the_period_at_a_small_configuration():
     """Generous on purpose: catches a gross regression (a cycle that no longer fits its
-    period at 300 particles), not a slow machine; the budget is timing_strict's."""
+    period at 300 particles). On the cycle thread's CPU time, which does not count the
+    time other processes held the CPU; still a speed figure, so not in the default run
+    (``tval-ecu timing`` prints it)."""
     config = with_particles(default_config(), 300)
-    result = run_timing(DB, config, read_inputs(REFERENCE, DB), cycles=1000)
+    result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=1000)
+    report = timing_report(result)
+    assert report["cpu"]["p99_us"] < report["period_us"], report["cpu"]
+
+
+@pytest.mark.timing_strict
+def test_p99_stays_below_the_period_at_a_small_configuration():
+    """The same on the wall clock: a machine busy with other work preempts cycles."""
+    config = with_particles(default_config(), 300)
+    result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=1000)
     report = timing_report(result)
     assert report["total"]["p99_us"] < report["period_us"], report["total"]
 
@@ -142,7 +158,7 @@ def test_p99_stays_below_the_period_at_a_small_configuration():
 @pytest.mark.timing_strict
 def test_budget_whole_cycle_at_10000_particles():
     """Issue 10's required column: p99.9 <= 2,000 us, max < 10,000 us (100 Hz, N = 10,000)."""
-    result = run_timing(DB, default_config(), read_inputs(builtin_trace_path(), DB))
+    result = run_timing(DB, default_config(), read_trace(builtin_trace_path(), DB))
     report = timing_report(result)
     total = report["total"]
     # On failure, also what the thread spent on and off the CPU: a long cycle counted as
@@ -156,7 +172,7 @@ def test_budget_whole_cycle_at_10000_particles():
 def test_budget_scheduler_jitter_in_real_time():
     """Issue 10: start jitter p99 <= 500 us on the fixed-rate scheduler (100 Hz, N = 10,000)."""
     result = run_timing(
-        DB, default_config(), read_inputs(builtin_trace_path(), DB), cycles=3000, realtime=True
+        DB, default_config(), read_trace(builtin_trace_path(), DB), cycles=3000, realtime=True
     )
     jitter = timing_report(result)["jitter"]
     assert jitter["p99_us"] <= 500.0, jitter

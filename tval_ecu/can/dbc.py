@@ -391,6 +391,8 @@ def load_database(path: str | os.PathLike[str] | None = None) -> CanDatabase:
         or multiplexed signals, no cycle time, E2E layout, limits that do not fit).
     """
     p = dbc_path(path)
+    if p.is_dir():
+        raise DbcError(f"DBC file {p} is a folder, not a file")
     if not p.is_file():
         raise DbcError(f"DBC file {p} not found")
     try:

@@ -161,6 +161,8 @@ _STATUS_FLAGS = (
     ("EST_RETRO_RESET", "est_retro_reset"),
     ("REQ_SPEED", "req_speed"),
     ("FAULT_MCU", "fault_mcu"),
+    ("BRAKE_OVERRIDE", "brake_override"),
+    ("FAULT_TX", "fault_tx"),
 )
 
 

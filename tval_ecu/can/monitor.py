@@ -5,15 +5,29 @@ Per message, in the order a frame meets them:
 
 1. DLC, CRC, then each signal's DBC range (:meth:`MessageCodec.decode`): any failure
    rejects the whole frame.
-2. Alive counter, with hysteresis: the counter must advance by 1..``max_counter_delta``
-   (mod 16); a delta above 1 is accepted and counts the frames lost. A repeated counter
-   (delta 0) is rejected as a stale frame. A larger jump is rejected too; the monitor
-   follows the new sequence once the next frame continues it (1..``max_counter_delta``
-   after the jumped value), and otherwise keeps its reference, so a single stale or
-   replayed frame among the sender's does not disturb them.
-3. Debounce: ``errors_to_invalid`` rejected frames in a row make the message invalid;
-   ``frames_to_recover`` accepted frames in a row make it valid again (and valid for the
-   first time after start-up).
+2. Alive counter, as the AUTOSAR E2E check and state machine read it (the counter is
+   4 bits, so "behind" and "ahead" are the halves of the circle around the last accepted
+   counter c):
+
+   - c+1 .. c+``max_counter_delta``: in sequence; a step above 1 counts the frames lost;
+   - c itself: a repeat, never new data (rejected);
+   - c-1 .. c-7: older than the last accepted (a stale or replayed frame): rejected;
+   - any other counter (a jump ahead, c+``max_counter_delta``+1 .. c+8): rejected, and
+     the start of a candidate sequence. ``resync_frames`` frames in a row, each
+     1..``max_counter_delta`` after the one before and each still ahead of c,
+     re-synchronise the monitor on the new sequence: the last of them is accepted. Any
+     other frame (in sequence with c, a repeat, or behind c) drops the candidate, so
+     frames older than the last accepted never take part in a re-synchronisation.
+
+   A timeout forgets the reference counter (a sender that restarts is silent first);
+   the first frame after it, as the first frame after start-up, is taken as the new
+   reference.
+3. Debounce: ``errors_to_invalid`` rejected frames in a row, or ``errors_in_window``
+   rejected frames among the last ``error_window`` received (an intermittent fault that
+   never gives two in a row), make the message invalid; it is valid again after
+   ``frames_to_recover`` accepted frames in a row once the window holds fewer than
+   ``errors_in_window`` rejected frames (and valid for the first time after start-up
+   after ``frames_to_recover`` accepted frames).
 4. Timeout: no accepted frame for ``timeout_periods`` of the message's DBC cycle time
    makes it invalid; recovery then needs ``frames_to_recover`` fresh frames.
 
@@ -35,6 +49,13 @@ from tval_ecu.core.messages import RxStatus
 T = TypeVar("T")
 SignalMap = Mapping[str, DecodedValue]
 
+#: Counters c-1 .. c-BEHIND of the last accepted c are older frames (module docstring).
+BEHIND = COUNTER_MODULO // 2 - 1
+#: The largest accepted counter step: the counters ahead of c that are not behind it.
+MAX_COUNTER_DELTA = COUNTER_MODULO - 1 - BEHIND
+#: The longest error-rate window (frames).
+MAX_ERROR_WINDOW = 64
+
 
 @dataclass(frozen=True, slots=True)
 class MonitorParams:
@@ -44,15 +65,34 @@ class MonitorParams:
     max_counter_delta: int = 2
     errors_to_invalid: int = 2
     frames_to_recover: int = 3
+    resync_frames: int = 3
+    error_window: int = 10
+    errors_in_window: int = 3
 
     def __post_init__(self) -> None:
-        for name in ("timeout_periods", "errors_to_invalid", "frames_to_recover"):
+        for name in (
+            "timeout_periods",
+            "errors_to_invalid",
+            "frames_to_recover",
+            "errors_in_window",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"monitor {name} = {getattr(self, name)} must be >= 1")
-        if not 1 <= self.max_counter_delta < COUNTER_MODULO:
+        if self.resync_frames < 2:
+            raise ValueError(
+                f"monitor resync_frames = {self.resync_frames} must be >= 2 (one frame that "
+                "jumps is never taken as a new sequence on its own)"
+            )
+        if not 1 <= self.max_counter_delta <= MAX_COUNTER_DELTA:
             raise ValueError(
                 f"monitor max_counter_delta = {self.max_counter_delta} must be in "
-                f"1..{COUNTER_MODULO - 1}"
+                f"1..{MAX_COUNTER_DELTA} (the half of the counter's circle ahead of the "
+                "last accepted counter)"
+            )
+        if not self.errors_in_window <= self.error_window <= MAX_ERROR_WINDOW:
+            raise ValueError(
+                f"monitor error_window = {self.error_window} must be in "
+                f"errors_in_window ({self.errors_in_window})..{MAX_ERROR_WINDOW}"
             )
 
 
@@ -78,14 +118,19 @@ class MessageMonitor:
         self.last_accept_ns: int | None = None
         self.stats = MessageStats()
         self._last_counter: int | None = None
-        self._jump_counter: int | None = None
+        self._sync: tuple[int, int] | None = None  # candidate sequence: last counter, length
         self._good_in_row = 0
         self._bad_in_row = 0
+        self._history = 0  # the last error_window frames, a bit set per rejected one
+        self._window_mask = (1 << params.error_window) - 1
         self._valid = False
         self._timed_out = False
         self._status = RxStatus.NEVER_RECEIVED
         self._accepted_at_update = 0
         self._fresh = False
+        self._advance = 0  # the sender's counter steps over every accepted frame
+        self._advance_at_update = 0
+        self._steps = 0
         self._decoded: tuple[int, Callable[[SignalMap], Any], Any] | None = None
 
     def on_frame(self, data: bytes | bytearray, t_ns: int) -> FrameFault | None:
@@ -93,45 +138,75 @@ class MessageMonitor:
         try:
             signals, counter = self.codec.decode(data)
         except FrameError as exc:
+            self._sync = None  # a candidate sequence needs its frames in a row
             self._reject(exc.fault)
             return exc.fault
-        if counter is not None and self._last_counter is not None:
-            step = self.params.max_counter_delta
-            delta = (counter - self._last_counter) % COUNTER_MODULO
-            if not 1 <= delta <= step:
-                jumped = self._jump_counter
-                if jumped is None or not 1 <= (counter - jumped) % COUNTER_MODULO <= step:
-                    if delta:  # a jump (not a repeat): a new sequence if the next follows it
-                        self._jump_counter = counter
-                    self._reject(FrameFault.COUNTER)
-                    return FrameFault.COUNTER
-                # The second frame of a new sequence confirms it: follow the sender.
-            else:
-                self.stats.lost += delta - 1
-        self._jump_counter = None
+        steps = 1 if counter is None else self._counter_steps(counter)
+        if not steps:
+            self._reject(FrameFault.COUNTER)
+            return FrameFault.COUNTER
+        self._advance += steps
         self._last_counter = counter
         self.signals = signals
         self.last_accept_ns = t_ns
         self.stats.accepted += 1
+        self._history = (self._history << 1) & self._window_mask
         self._bad_in_row = 0
         self._good_in_row += 1
         self._timed_out = False
-        if not self._valid and self._good_in_row >= self.params.frames_to_recover:
+        if (
+            not self._valid
+            and self._good_in_row >= self.params.frames_to_recover
+            and self._history.bit_count() < self.params.errors_in_window
+        ):
             self._valid = True
         return None
+
+    def _counter_steps(self, counter: int) -> int:
+        """The alive-counter check (module docstring): 0 rejects the frame.
+
+        Otherwise the sender's steps since the last accepted frame (1 after a
+        re-synchronisation, or for the first frame).
+        """
+        ref = self._last_counter
+        if ref is None:
+            return 1
+        step = self.params.max_counter_delta
+        delta = (counter - ref) % COUNTER_MODULO
+        if 1 <= delta <= step:
+            self.stats.lost += delta - 1
+            self._sync = None
+            return delta
+        if delta == 0 or COUNTER_MODULO - delta <= BEHIND:
+            self._sync = None  # a repeat is never new data, an older frame never resyncs
+            return 0
+        sync = self._sync
+        continues = sync is not None and 1 <= (counter - sync[0]) % COUNTER_MODULO <= step
+        length = sync[1] + 1 if continues and sync is not None else 1
+        if length >= self.params.resync_frames:
+            self._sync = None
+            return 1
+        self._sync = (counter, length)
+        return 0
 
     def _reject(self, fault: FrameFault) -> None:
         self.stats.rejected[fault] += 1
         self.stats.rejected_total += 1
         self._good_in_row = 0
         self._bad_in_row += 1
-        if self._bad_in_row >= self.params.errors_to_invalid:
+        self._history = ((self._history << 1) | 1) & self._window_mask
+        if (
+            self._bad_in_row >= self.params.errors_to_invalid
+            or self._history.bit_count() >= self.params.errors_in_window
+        ):
             self._valid = False
 
     def update(self, t_ns: int) -> RxStatus:
         """Apply the timeout at ``t_ns`` and return the message's status."""
         self._fresh = self.stats.accepted != self._accepted_at_update
         self._accepted_at_update = self.stats.accepted
+        self._steps = self._advance - self._advance_at_update
+        self._advance_at_update = self._advance
         last = self.last_accept_ns
         if last is None:
             self._status = (
@@ -142,6 +217,8 @@ class MessageMonitor:
             if not self._timed_out:
                 self._timed_out = True
                 self.stats.timeouts += 1
+                self._last_counter = None  # the next frame starts a new sequence
+                self._sync = None
             self._valid = False
             self._good_in_row = 0
             self._status = RxStatus.TIMEOUT
@@ -157,6 +234,14 @@ class MessageMonitor:
     def fresh(self) -> bool:
         """Whether a frame was accepted between the last two :meth:`update` calls."""
         return self._fresh
+
+    @property
+    def steps(self) -> int:
+        """Sender periods between the newest frames at the last two :meth:`update` calls.
+
+        The alive counter's advance over the frames accepted between them (0: none).
+        """
+        return self._steps
 
     def decoded(self, decoder: Callable[[SignalMap], T]) -> T | None:
         """The last accepted frame as a typed message, converted once per accepted frame."""

@@ -55,7 +55,10 @@ class RxStatus(enum.Enum):
     """The frame is intact but a signal the ECU needs is SNA (a sensor reports a fault)."""
     FROZEN = "frozen"
     """Intact frames whose values repeat exactly while the car moves (a stuck sensor or
-    gateway; :func:`tval_ecu.core.step.frozen_check`)."""
+    gateway; :func:`tval_ecu.core.plausibility.frozen_check`)."""
+    IMPLAUSIBLE = "implausible"
+    """Intact frames with a value no car can produce (a wheel that jumps faster than any
+    torque turns it; :func:`tval_ecu.core.plausibility.wheel_check`)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -66,6 +69,9 @@ class Received(Generic[T]):
     status: RxStatus
     fresh: bool = False
     """Whether a new frame was accepted since the previous cycle."""
+    steps: int = 0
+    """The sender's periods from the previous cycle's newest frame to this one's (the
+    alive counter's advance, lost frames included; 0: no new frame)."""
 
     @property
     def valid(self) -> bool:
@@ -124,6 +130,8 @@ class RuntimeHealth:
     overrun_count: int
     overrun_last_cycle: bool
     rx_fault_count: int
+    tx_error_last_cycle: bool = False
+    """A frame failed to encode in the previous cycle and was withheld."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -170,6 +178,10 @@ class TvalStatus:
     """The estimated speed is high enough for TVAL (``[limits].min_speed_m_s``)."""
     fault_mcu: bool = False
     """The motor controller reports its own driver fallback (``MCU_STATUS``)."""
+    brake_override: bool = False
+    """The brake pedal is pressed: TVAL handed back, no drive torque requested."""
+    fault_tx: bool = False
+    """A frame of the ECU failed its own DBC check and was withheld within the last second."""
 
 
 @dataclass(frozen=True, slots=True)

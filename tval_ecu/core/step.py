@@ -15,8 +15,9 @@ Arbitration (all torques N m, FL FR RL RR):
   may act only in the normal modes (``DRIVER_ONLY`` and the ``TVAL_*`` modes), with
   valid wheel speeds, GNSS and driver demand and a valid estimate, and while the motor
   controller applies the commands (no fallback in ``MCU_STATUS``; ``FAULT_MCU`` shows
-  it); otherwise its request
-  counter is cleared (w1 = 0) and the fallbacks below bring the torques to the driver's.
+  it) and the brake pedal is released; otherwise its request counter is cleared
+  (w1 = 0) and the fallbacks below bring the torques to the driver's. A frame withheld
+  by the encoder (``FAULT_TX``, for :data:`EVENT_FLAG_NS`) turns TVAL's request off.
 - ``INIT``: until every required input has been valid; the output ramps from zero to
   the target (no TVAL action exists yet to hold).
 - ``DRIVER_ONLY``: the output is the target.
@@ -39,13 +40,15 @@ Arbitration (all torques N m, FL FR RL RR):
   for learning that stability, availability or the minimum speed forbids, else
   ``DRIVER_ONLY``.
 
-Frozen wheel speeds: ``WHEEL_SPEEDS`` whose four values repeat the previous frame's
-exactly in :data:`FROZEN_REPEATS` fresh frames in a row while a wheel turns faster than
-:data:`FROZEN_MIN_SPEED_M_S` count as invalid (``RxStatus.FROZEN``, ``FAULT_WHEEL_SPEEDS``),
-until :data:`FROZEN_RECOVER_FRAMES` changed frames in a row (:func:`frozen_check`). The
-frames are intact, so the receive monitor cannot see it; a turning wheel's sensor noise
-(0.7 rad/s on the bench, against the signal's 0.025 rad/s resolution) makes an exact
-repeat of all four values about a 1e-8 chance per frame.
+Wheel speeds are checked for plausibility before anything uses them
+(:mod:`tval_ecu.core.plausibility`: frozen values, a wheel that jumps faster than any
+torque can turn it, a wheel far faster than the other three and GNSS); implausible
+wheel speeds count as invalid (``FAULT_WHEEL_SPEEDS``).
+
+Brake pedal: while ``DRIVER_DEMAND`` reports the brake pedal pressed, TVAL is handed back
+at once (its request and weight cleared, the output still moving at the motor's rate)
+and no wheel is asked for drive torque: the driver's torques are cut to
+:math:`\min(T^*_k, 0)` (``BRAKE_OVERRIDE``).
 
 The ramp of one step moves each wheel torque towards its target by at most
 :math:`\dot T_{max} \Delta t`:
@@ -82,8 +85,6 @@ from tval_ecu.core.messages import (
     EcuInputs,
     EcuOutputs,
     Mode,
-    Received,
-    RxStatus,
     TorqueCommand,
     Torques,
     TvalDiag,
@@ -92,8 +93,8 @@ from tval_ecu.core.messages import (
     TvalLearning,
     TvalSafety,
     TvalStatus,
-    WheelSpeeds,
 )
+from tval_ecu.core.plausibility import FrozenCheck, WheelCheck, frozen_check, wheel_check
 from tval_ecu.core.tyre import mu_and_slope_particles, slip_ratio
 from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
 
@@ -105,16 +106,9 @@ BASE_PERIOD_NS = 10_000_000
 ZERO_TORQUES: Torques = (0.0, 0.0, 0.0, 0.0)
 
 #: How long an estimator event (re-initialisation, gated measurement, retrogressive
-#: reset) stays flagged on TVAL_STATUS (ns).
+#: reset) or a withheld frame (``FAULT_TX``, TVAL's request off meanwhile) stays flagged
+#: on TVAL_STATUS (ns).
 EVENT_FLAG_NS = 1_000_000_000
-#: Exact repeats of all four wheel speeds in a row that make them frozen (module docstring).
-FROZEN_REPEATS = 2
-#: Fastest wheel (m/s at the tyre) below which repeats are normal (a car at rest).
-FROZEN_MIN_SPEED_M_S = 1.0
-#: Changed frames in a row that make frozen wheel speeds valid again (as the monitor's
-#: ``frames_to_recover``).
-FROZEN_RECOVER_FRAMES = 3
-
 #: One-sided 95 % quantile of the standard normal: D's lower confidence bound is
 #: mean - 1.645 std for STOP_DIST_MIN.
 STOP_CONFIDENCE_Z = 1.645
@@ -172,38 +166,6 @@ class EcuParams:
 
 
 @dataclass(frozen=True, slots=True)
-class FrozenCheck:
-    """The frozen-value check's memory (:func:`frozen_check`)."""
-
-    last: tuple[float, float, float, float] | None = None
-    repeats: int = 0
-    changes: int = 0
-    frozen: bool = False
-
-
-def frozen_check(
-    ws: Received[WheelSpeeds], check: FrozenCheck, radius_m: float
-) -> tuple[Received[WheelSpeeds], FrozenCheck]:
-    """``ws`` marked ``RxStatus.FROZEN`` while its values are frozen (module docstring).
-
-    Only a fresh, valid frame moves the check; the returned message is ``ws`` itself
-    when it is not frozen.
-    """
-    if ws.fresh and ws.valid and ws.message is not None:
-        omega = ws.message.omega_rad_s
-        moving = max(abs(w) for w in omega) * radius_m > FROZEN_MIN_SPEED_M_S
-        same = moving and omega == check.last
-        # (both counts capped where they stop mattering, so the state stays bounded)
-        repeats = min(check.repeats + 1, FROZEN_REPEATS) if same else 0
-        changes = 0 if same else min(check.changes + 1, FROZEN_RECOVER_FRAMES)
-        frozen = repeats >= FROZEN_REPEATS if not check.frozen else changes < FROZEN_RECOVER_FRAMES
-        check = FrozenCheck(omega, repeats, changes, frozen)
-    if check.frozen:
-        return Received(ws.message, RxStatus.FROZEN, ws.fresh), check
-    return ws, check
-
-
-@dataclass(frozen=True, slots=True)
 class EcuState:
     """Discrete state of the arbiter between steps."""
 
@@ -216,6 +178,8 @@ class EcuState:
     reinit_flag_until_ns: int = -1
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
+    tx_flag_until_ns: int = -1
+    """Until when ``FAULT_TX`` shows (and TVAL's request stays off) after a withheld frame."""
     tval: TvalState = field(default_factory=TvalState)
     applied_nm: Torques = ZERO_TORQUES
     """The torques the motors applied over the last cycle, as the estimator models them
@@ -225,6 +189,8 @@ class EcuState:
     degraded: bool = False
     frozen: FrozenCheck = field(default_factory=FrozenCheck)
     """The frozen wheel-speed check's memory."""
+    wheels: WheelCheck = field(default_factory=WheelCheck)
+    """The implausible-wheel check's memory."""
     ramp_offset_nm: Torques = ZERO_TORQUES
     """What the output still differs from the driver's torques by in ``FALLBACK_RAMP``
     (it decays to zero at the fallback ramp's rate, :func:`arbitrate`)."""
@@ -292,14 +258,36 @@ def _clamp(torques: Torques, vehicle: VehicleParams) -> Torques:
     return (a, b, c, d)
 
 
-def _driver_target(inputs: EcuInputs, vehicle: VehicleParams) -> Torques | None:
+def _checked_wheels(
+    inputs: EcuInputs, state: EcuState, params: EcuParams
+) -> tuple[EcuInputs, FrozenCheck, WheelCheck]:
+    """The inputs with the wheel speeds' plausibility applied, and the checks' memories."""
+    ws, frozen = frozen_check(inputs.wheel_speeds, state.frozen, params.vehicle.radius_m)
+    gnss = inputs.gnss.message if _gnss_ok(inputs) else None
+    gnss_speed = None if gnss is None else gnss.speed_m_s
+    ws, wheels = wheel_check(
+        ws, gnss_speed, inputs.t_ns, state.wheels, params.vehicle, params.period_ns
+    )
+    if ws is not inputs.wheel_speeds:
+        inputs = replace(inputs, wheel_speeds=ws)
+    return inputs, frozen, wheels
+
+
+def _brake_pressed(inputs: EcuInputs) -> bool:
+    """Whether a valid ``DRIVER_DEMAND`` reports the brake pedal pressed."""
+    drv = inputs.driver
+    return drv.valid and drv.message is not None and drv.message.brake_pedal_pressed
+
+
+def _driver_target(inputs: EcuInputs, vehicle: VehicleParams, brake: bool) -> Torques | None:
+    """The driver's wheel torques (None: no valid request); no drive torque under the brake."""
     drv = inputs.driver
     if not drv.valid or drv.message is None or not drv.message.accel_request_valid:
         return None
     a_req = drv.message.accel_request_m_s2
     if not math.isfinite(a_req):
         return None
-    fl, fr, rl, rr = (float(x) for x in driver_wheel_torques(a_req, vehicle))
+    fl, fr, rl, rr = (float(x) for x in driver_wheel_torques(a_req, vehicle, brake))
     return (fl, fr, rl, rr)
 
 
@@ -314,8 +302,9 @@ def arbitrate(
     sensors_ok: bool,
     state: EcuState,
     params: EcuParams,
+    brake: bool = False,
 ) -> tuple[Torques, EcuState]:
-    """Torque arbitration (module docstring): torques out and the new state.
+    r"""Torque arbitration (module docstring): torques out and the new state.
 
     Parameters
     ----------
@@ -328,6 +317,9 @@ def arbitrate(
         Whether the required sensor inputs (wheel speeds, GNSS) are valid.
     state, params
         Arbiter state and parameters.
+    brake
+        The brake pedal is pressed: in every mode no wheel is asked for drive torque
+        (a held or ramped output included), :math:`T_k \le 0` before the rate limit.
     """
     ramp_nm = params.fallback_ramp_nm_s * params.period_ns / NS_PER_S
     rate_nm = params.vehicle.max_torque_rate_nm_s * params.period_ns / NS_PER_S
@@ -374,6 +366,10 @@ def arbitrate(
     else:
         out = target
         mode = Mode.DRIVER_ONLY
+    if brake:
+        out = _no_drive(out)
+        if mode is Mode.FALLBACK_RAMP:
+            offset = _minus(out, target)  # what is left of the difference, braking
     out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
     new = replace(
         state,
@@ -385,6 +381,11 @@ def arbitrate(
         ramp_offset_nm=offset if mode is Mode.FALLBACK_RAMP else ZERO_TORQUES,
     )
     return out, new
+
+
+def _no_drive(torques: Torques) -> Torques:
+    t = torques
+    return (min(t[0], 0.0), min(t[1], 0.0), min(t[2], 0.0), min(t[3], 0.0))
 
 
 def _minus(a: Torques, b: Torques) -> Torques:
@@ -448,12 +449,20 @@ def _run_estimator(
         if sensors_ok and meas.speed_m_s is not None and meas.wheel_speeds_rad_s is not None:
             pf.initialise(meas)
         return None
-    rain = inputs.rain_light
-    rain_state = rain.message.surface_state if rain.valid and rain.message is not None else None
     t = applied
     return pf.step(
-        meas, 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3]), params.period_ns / NS_PER_S, rain_state
+        meas,
+        0.5 * (t[0] + t[1]),
+        0.5 * (t[2] + t[3]),
+        params.period_ns / NS_PER_S,
+        _rain_state(inputs),
     )
+
+
+def _rain_state(inputs: EcuInputs) -> str | None:
+    """The rain/light sensor's surface state, None if invalid or SNA (``FAULT_RAIN_LIGHT``)."""
+    rain = inputs.rain_light
+    return rain.message.surface_state if rain.valid and rain.message is not None else None
 
 
 def _published(
@@ -637,10 +646,9 @@ def ecu_step(
     outputs, state
         What to send this cycle and the state for the next.
     """
-    wheel_speeds, frozen = frozen_check(inputs.wheel_speeds, state.frozen, params.vehicle.radius_m)
-    if wheel_speeds is not inputs.wheel_speeds:
-        inputs = replace(inputs, wheel_speeds=wheel_speeds)
-    target = _driver_target(inputs, params.vehicle)
+    inputs, frozen, wheels = _checked_wheels(inputs, state, params)
+    brake = _brake_pressed(inputs)
+    target = _driver_target(inputs, params.vehicle, brake)
     gnss_ok = _gnss_ok(inputs)
     sensors_ok = inputs.wheel_speeds.valid and gnss_ok
     fallback = mcu_fallback(inputs)
@@ -650,15 +658,25 @@ def ecu_step(
         probe()
     h = inputs.health
     overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
+    t = inputs.t_ns
+    tx_until = t + EVENT_FLAG_NS if h.tx_error_last_cycle else state.tx_flag_until_ns
+    tx_fault = t < tx_until
     decision, tval_state = _controller(
-        inputs, est, state, params, sensors_ok, target, degraded, applied, fallback
+        inputs,
+        est,
+        state,
+        params,
+        sensors_ok and not brake,
+        target,
+        degraded or tx_fault,
+        applied,
+        fallback,
     )
     if probe is not None:
         probe()
     torques, new_state = arbitrate(
-        inputs.t_ns, _blended(target, decision), sensors_ok, state, params
+        inputs.t_ns, _blended(target, decision), sensors_ok, state, params, brake
     )
-    t = inputs.t_ns
     until = t + EVENT_FLAG_NS  # an estimator event's flag shows this long
     new_state = replace(
         new_state,
@@ -666,6 +684,7 @@ def ecu_step(
         tval=tval_state,
         applied_nm=applied,
         frozen=frozen,
+        wheels=wheels,
         overrun_run=overrun_run,
         clean_run=clean_run,
         degraded=degraded,
@@ -678,6 +697,7 @@ def ecu_step(
         retro_flag_until_ns=(
             until if est is not None and est.retro_reset else state.retro_flag_until_ns
         ),
+        tx_flag_until_ns=tx_until,
     )
     estimate, safety, learning = _published(est, decision, sensors_ok)
     active = decision is not None and decision.weight > 0.0
@@ -692,13 +712,15 @@ def ecu_step(
         fault_wheel_speeds=not inputs.wheel_speeds.valid,
         fault_gnss=not gnss_ok,
         fault_driver_demand=target is None,
-        fault_rain_light=not inputs.rain_light.valid,
+        fault_rain_light=_rain_state(inputs) is None,
         fault_overrun=h.overrun_last_cycle or degraded,
         fault_estimator=not estimate.valid,
         est_reinit=t < new_state.reinit_flag_until_ns,
         est_meas_rejected=t < new_state.rejected_flag_until_ns,
         est_retro_reset=t < new_state.retro_flag_until_ns,
         fault_mcu=fallback,
+        brake_override=brake,
+        fault_tx=tx_fault,
     )
     counters = state.filter.counters if state.filter is not None else None
     diag_est = TvalDiagEst(

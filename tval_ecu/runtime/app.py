@@ -32,6 +32,7 @@ import numpy.typing as npt
 from tval_ecu.can import frames
 from tval_ecu.can.bus import data_frame, drain, feed
 from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
+from tval_ecu.can.e2e import COUNTER_MODULO
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
 from tval_ecu.config import EcuConfig
 from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth, RxStatus
@@ -105,6 +106,25 @@ class EcuSetupError(ValueError):
     """The DBC and the ECU configuration do not fit together."""
 
 
+def check_torque_limits(db: CanDatabase, config: EcuConfig) -> None:
+    """Refuse vehicle torque limits that ``TVAL_TORQUE_CMD`` cannot carry.
+
+    The step clamps every wheel torque to [-max_brake_torque_nm, max_drive_torque_nm];
+    each ``TORQUE_*`` signal's DBC range must hold that interval, or commands near the
+    limits could not be encoded and would never reach the motors.
+    """
+    vehicle = config.step.vehicle
+    lo, hi = -vehicle.max_brake_torque_nm, vehicle.max_drive_torque_nm
+    for s in db["TVAL_TORQUE_CMD"].spec.data_signals:
+        if s.name.startswith("TORQUE_") and not (s.minimum <= lo and hi <= s.maximum):
+            raise EcuSetupError(
+                f"{config.source}: vehicle torque limits [-{vehicle.max_brake_torque_nm:g}, "
+                f"{vehicle.max_drive_torque_nm:g}] N m (max_brake_torque_nm, "
+                f"max_drive_torque_nm) exceed TVAL_TORQUE_CMD.{s.name}'s DBC range "
+                f"[{s.minimum:g}, {s.maximum:g}] N m in {db.path}"
+            )
+
+
 @dataclass(slots=True)
 class EcuCounters:
     """Counts since start."""
@@ -145,6 +165,7 @@ class EcuApp:
     """
 
     def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
+        check_torque_limits(db, config)
         keep_heap()  # once per process: no page faults on the cycle's temporaries
         single_threaded_blas()  # once per process: the same sums on any number of cores
         warm_up_kernels(config.step.vehicle)  # no cycle compiles or loads a kernel
@@ -176,6 +197,7 @@ class EcuApp:
         self.counters = EcuCounters()
         self.overrun_count = 0
         self._overrun_last = False
+        self._tx_error_last = False
         self._step_time_us = 0
         #: Set to record every cycle's stage boundaries (``tval-ecu timing``).
         self.stage_stamps: StageStamps | None = None
@@ -192,8 +214,8 @@ class EcuApp:
         except ValueError:
             # An intact frame whose needed signal is SNA (a dead wheel-speed sensor):
             # not usable, flagged as such; the step falls back as for any invalid input.
-            return Received(None, RxStatus.SIGNAL_NOT_AVAILABLE, mon.fresh)
-        return Received(message, mon.status, mon.fresh)
+            return Received(None, RxStatus.SIGNAL_NOT_AVAILABLE, mon.fresh, mon.steps)
+        return Received(message, mon.status, mon.fresh, mon.steps)
 
     def cycle(self, t_ns: int) -> EcuOutputs | None:
         """Run one cycle at time ``t_ns`` (module docstring).
@@ -225,6 +247,7 @@ class EcuApp:
                 overrun_count=self.overrun_count,
                 overrun_last_cycle=self._overrun_last,
                 rx_fault_count=self.monitor.fault_count,
+                tx_error_last_cycle=self._tx_error_last,
             ),
         )
         w1 = time.perf_counter_ns()
@@ -274,6 +297,7 @@ class EcuApp:
         """Frames of the messages due this cycle, counter and CRC applied by the codec."""
         c = self.counters
         out_frames: list[can.Message] = []
+        self._tx_error_last = False
         for tx in self._tx:
             if c.cycles % tx.every:
                 continue
@@ -283,9 +307,10 @@ class EcuApp:
             except EncodeError:
                 # The step clamps every value it sends; reaching this is a bug, and the
                 # frame is withheld (the receiver times out to its fallback) rather than
-                # sent with an invented value.
+                # sent with an invented value; the next TVAL_STATUS shows FAULT_TX.
                 c.encode_errors += 1
+                self._tx_error_last = True
                 continue
-            self._tx_counter[name] = (self._tx_counter[name] + 1) % 16
+            self._tx_counter[name] = (self._tx_counter[name] + 1) % COUNTER_MODULO
             out_frames.append(data_frame(tx.codec.spec.frame_id, data, t_ns))
         return out_frames

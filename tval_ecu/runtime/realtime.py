@@ -8,6 +8,7 @@ in, shuts the bus down and returns its counts.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from tval_ecu.can.bus import open_bus
@@ -36,6 +37,7 @@ def run_ecu_realtime(
     stop: threading.Event,
     duration_ns: int | None = None,
     ready: threading.Event | None = None,
+    on_ready: Callable[[], None] | None = None,
 ) -> EcuRunResult:
     """Run the ECU on ``interface``/``channel`` until ``stop`` is set or for ``duration_ns``.
 
@@ -43,7 +45,9 @@ def run_ecu_realtime(
     given) is set once the bus is open and the application built, just before the first
     cycle: a bench or test that starts the ECU in a thread waits on it, as a HIL rig
     waits for the ECU to boot, so that the ECU's start-up time (JIT cache loading, which
-    takes seconds on a slow machine) is not counted as missed cycles.
+    takes seconds on a slow machine) is not counted as missed cycles. ``on_ready`` (if
+    given) is called at the same moment: ``tval-ecu`` says it is running only then, so a
+    bus that cannot be opened gives its error alone.
 
     Raises
     ------
@@ -61,6 +65,8 @@ def run_ecu_realtime(
 
         if ready is not None:
             ready.set()
+        if on_ready is not None:
+            on_ready()
         loop = run_fixed_rate(
             clock,
             config.period_ns,

@@ -1,12 +1,17 @@
 """``tval-ecu timing``: the real ECU cycle on recorded inputs, timed per stage.
 
-The ECU's input frames of a trace (any python-can log format; by default
-:data:`BUILTIN_TRACE`, the first 100 s of ``eudc-mixed`` with three surface changes and
-four active-learning cycles) are fed through a python-can virtual bus into an
-:class:`~tval_ecu.runtime.app.EcuApp`, cycle by cycle in the trace's own time: before
-cycle ``t`` every input frame stamped at or before ``t``. As the app is deterministic and
-fed what the bench fed it, it re-runs the recorded drive (estimator resets, resampling,
-DCEE and regulation) and the sample holds those steps. Each cycle's stage boundaries are
+The trace (any format :func:`tval_ecu.can.trace.read_trace` reads, with its checks and
+bounds, the same reader as ``tval-bench replay``; by default :data:`BUILTIN_TRACE`, the
+first 100 s of ``eudc-mixed`` with three surface changes and four active-learning
+cycles) has its ECU input frames fed through a python-can virtual bus into an
+:class:`~tval_ecu.runtime.app.EcuApp`, cycle by cycle in the trace's own time, by the
+replay's feeder (:class:`~tval_ecu.runtime.feed.InputFeeder`: before cycle ``t`` every
+input frame stamped before ``t``, and those stamped ``t`` that were logged before the
+ECU's first output of ``t``). As the app is deterministic and fed what the bench fed it,
+it re-runs the recorded drive (estimator resets, resampling, DCEE and regulation) and the
+sample holds those steps. The cycle count, and with it every per-cycle array, is bounded
+(:data:`~tval_ecu.runtime.feed.MAX_CYCLES`); the start lateness is kept only in real
+time. Each cycle's stage boundaries are
 stamped with ``perf_counter_ns`` (:class:`~tval_ecu.runtime.app.StageStamps`):
 
 ``drain``, ``decode_monitor``, ``estimator``, ``controller`` (DCEE and regulation),
@@ -29,7 +34,6 @@ own cost; the spread above it is the machine's (:func:`timing_report`).
 from __future__ import annotations
 
 import gc
-import itertools
 import resource
 import time
 from collections.abc import Sequence
@@ -44,9 +48,11 @@ import numpy.typing as npt
 
 from tval_ecu.can.bus import drain
 from tval_ecu.can.dbc import CanDatabase
+from tval_ecu.can.trace import Trace
 from tval_ecu.config import EcuConfig
-from tval_ecu.runtime.app import ECU_NODE, STAGES, EcuApp, StageStamps
+from tval_ecu.runtime.app import STAGES, EcuApp, StageStamps
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
+from tval_ecu.runtime.feed import InputFeeder
 from tval_ecu.runtime.scheduler import run_fixed_rate
 
 #: The built-in trace: ECU input frames of eudc-mixed (seed 1), 0-100 s.
@@ -58,30 +64,12 @@ OFF_CPU_NS = 100_000
 
 
 class TimingError(ValueError):
-    """A trace that cannot be used for timing (unreadable, empty, no ECU inputs)."""
+    """Timing that cannot be done (options, a trace too short for the warm-up)."""
 
 
 def builtin_trace_path() -> Path:
     """Path of :data:`BUILTIN_TRACE` inside the installed package."""
     return Path(str(resources.files("tval_ecu") / "data" / BUILTIN_TRACE))
-
-
-def read_inputs(path: Path, db: CanDatabase) -> list[can.Message]:
-    """The ECU's input frames of a trace, in time order (clear errors otherwise)."""
-    ecu_in = db.ids_received_by(ECU_NODE)
-    try:
-        with can.LogReader(str(path)) as reader:
-            frames = [m for m in reader if m.arbitration_id in ecu_in and not m.is_error_frame]
-    except FileNotFoundError as exc:
-        raise TimingError(f"trace {path} not found") from exc
-    except (OSError, ValueError, EOFError) as exc:
-        raise TimingError(f"trace {path} is not a readable CAN log: {exc}") from exc
-    if not frames:
-        raise TimingError(f"trace {path} holds no ECU input frame")
-    stamps = [m.timestamp for m in frames]
-    if any(b < a for a, b in itertools.pairwise(stamps)):
-        raise TimingError(f"trace {path}: timestamps go backwards (sort it first)")
-    return frames
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,7 +118,7 @@ def percentiles_us(x_ns: npt.NDArray[np.int64]) -> dict[str, float]:
 def run_timing(
     db: CanDatabase,
     config: EcuConfig,
-    frames: list[can.Message],
+    trace: Trace,
     cycles: int | None = None,
     warmup: int = DEFAULT_WARMUP,
     realtime: bool = False,
@@ -141,8 +129,9 @@ def run_timing(
     ----------
     db, config
         The DBC and the ECU configuration.
-    frames
-        ECU input frames in time order (:func:`read_inputs`).
+    trace
+        The checked trace (:func:`tval_ecu.can.trace.read_trace`); its ECU input frames
+        drive the cycles (:class:`~tval_ecu.runtime.feed.InputFeeder`).
     cycles
         Cycles measured after the warm-up (default: as many as the trace covers).
     warmup
@@ -151,9 +140,9 @@ def run_timing(
         Run on the scheduler and the wall clock and measure the start lateness.
     """
     period = config.period_ns
-    frame_ns = [round(m.timestamp * 1e9) for m in frames]
-    start_ns, end_ns = frame_ns[0], frame_ns[-1]
-    available = (end_ns - start_ns) // period + 1
+    inputs = InputFeeder(trace, db, period)
+    start_ns = inputs.start_ns
+    available = inputs.cycles
     total = available if cycles is None else min(available, warmup + cycles)
     if total <= warmup:
         raise TimingError(
@@ -171,21 +160,19 @@ def run_timing(
         ecu_bus.shutdown()
         raise
     stamps = StageStamps(total - warmup)
-    lateness = np.zeros(total, dtype=np.int64)
+    lateness = np.zeros(total if realtime else 0, dtype=np.int64)
     cpu_ns = np.zeros(total, dtype=np.int64)
     call_wall_ns = np.zeros(total, dtype=np.int64)
     active = 0
-    k = 0  # frames fed
     n = 0  # cycles run
 
     def one_cycle(deadline_ns: int) -> None:
-        nonlocal k, n, active
+        nonlocal n, active
         if realtime:  # the start, before the harness feeds this cycle's input frames
             lateness[n] = wall.now_ns() - deadline_ns
-        t = start_ns + n * period
-        while k < len(frames) and frame_ns[k] <= t:
-            feeder.send(frames[k])
-            k += 1
+        t = inputs.cycle_ns(n)
+        for m in inputs.due(t):
+            feeder.send(m)
         if n == warmup:
             app.stage_stamps = stamps
         sim_clock.set_ns(t)
