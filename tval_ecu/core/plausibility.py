@@ -136,9 +136,10 @@ class WheelCheck:
     """Fresh frames in a row in which every flagged wheel agreed with the others."""
 
 
-def _overspeed(speed_m_s: float, ref_m_s: float) -> bool:
+def _overspeed_limit(ref_m_s: float) -> float:
+    """The speed above which a wheel is faster than ``ref_m_s`` beyond belief."""
     ref = abs(ref_m_s)
-    return abs(speed_m_s) > max(OVERSPEED_RATIO * ref, ref + OVERSPEED_MARGIN_M_S)
+    return max(OVERSPEED_RATIO * ref, ref + OVERSPEED_MARGIN_M_S)
 
 
 def implausible_now(
@@ -150,22 +151,24 @@ def implausible_now(
 ) -> Flags:
     """Which wheels fail the rate or the overspeed test in this frame (module docstring).
 
-    ``gnss_speed_m_s`` must be finite or None; a wheel that is not finite fails.
+    ``gnss_speed_m_s`` must be finite or None; a wheel that is not finite fails (and is
+    left out of the others' references).
     """
     r = vehicle.radius_m
     step = max_wheel_accel_rad_s2(vehicle) * dt_s + NOISE_ALLOWANCE_RAD_S
-    out = []
+    finite = [math.isfinite(w) for w in omega]
+    speeds = [abs(w) * r if ok else 0.0 for w, ok in zip(omega, finite, strict=True)]
+    ranked = sorted(speeds)
+    fastest, second = ranked[3], ranked[2]
+    # Faster than both references: above the larger of their limits (GNSS: none if None).
+    gnss_limit = -math.inf if gnss_speed_m_s is None else _overspeed_limit(gnss_speed_m_s)
+    out = [True, True, True, True]
     for i in range(4):
-        if not math.isfinite(omega[i]):
-            out.append(True)
+        if not finite[i]:
             continue
         jump = previous is not None and not abs(omega[i] - previous[i]) <= step
-        others = [abs(omega[j]) for j in range(4) if j != i and math.isfinite(omega[j])]
-        fastest_other = max(others, default=0.0) * r
-        over = _overspeed(omega[i] * r, fastest_other) and (
-            gnss_speed_m_s is None or _overspeed(omega[i] * r, gnss_speed_m_s)
-        )
-        out.append(jump or over)
+        fastest_other = second if speeds[i] == fastest else fastest
+        out[i] = jump or speeds[i] > max(_overspeed_limit(fastest_other), gnss_limit)
     return out[0], out[1], out[2], out[3]
 
 
