@@ -100,7 +100,9 @@ def test_a_record_with_infinite_torque_limits_is_refused():
     """A side file may hold ``Infinity`` (json reads it as a float): refused by name."""
     data = json.loads(json.dumps(config_to_dict(default_config())))
     data["vehicle"]["max_drive_torque_nm"] = float("inf")
-    with pytest.raises(EcuConfigError, match="max_drive_torque_nm = inf must be a finite"):
+    with pytest.raises(
+        EcuConfigError, match=r"json: vehicle\.max_drive_torque_nm = inf must be a finite"
+    ):
         config_from_dict(data, "run.log.ecu.json")
 
 

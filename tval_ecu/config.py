@@ -376,7 +376,7 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
             overrun_degrade_cycles=int(data["overrun_degrade_cycles"]),
             overrun_recover_cycles=int(data["overrun_recover_cycles"]),
         )
-        step.vehicle.validate(where)
+        step.vehicle.validate(f"{where}: vehicle")
         return EcuConfig(
             step=step,
             monitor=MonitorParams(**data["monitor"]),
@@ -385,6 +385,8 @@ def config_from_dict(data: Mapping[str, Any], where: str) -> EcuConfig:
             spin_ns=int(data.get("spin_ns", 0)),
             source=where,
         )
+    except VehicleConfigError as exc:  # names its key already
+        raise EcuConfigError(str(exc)) from exc
     except (KeyError, TypeError, ValueError) as exc:
         raise EcuConfigError(f"{where}: not an ECU configuration record: {exc!r}") from exc
 

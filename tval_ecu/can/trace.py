@@ -284,9 +284,11 @@ def skipped_text(trace: Trace) -> str:
     """The lines of a trace that held no frame (:attr:`Trace.skipped_lines`), as a sentence."""
     numbers = ", ".join(map(str, trace.skipped_line_numbers))
     more = ", ..." if trace.skipped_lines > len(trace.skipped_line_numbers) else ""
+    n = trace.skipped_lines
+    lines = "1 line holds" if n == 1 else f"{n} lines hold"
     return (
-        f"{trace.path}: {trace.skipped_lines} lines hold no frame that can be read and were "
-        f"skipped (lines {numbers}{more})"
+        f"{trace.path}: {lines} no frame that can be read and "
+        f"{'was' if n == 1 else 'were'} skipped (line{'' if n == 1 else 's'} {numbers}{more})"
     )
 
 
