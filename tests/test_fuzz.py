@@ -9,6 +9,7 @@ longer campaign: ``TVAL_FUZZ_EXAMPLES=20000 TVAL_FUZZ_SEED=$RANDOM pytest
 tests/test_fuzz.py``.
 """
 
+import contextlib
 import math
 import os
 
@@ -82,6 +83,22 @@ def check_safe(commands):
         previous = torques
 
 
+@contextlib.contextmanager
+def warm_ecu(channel):
+    """A running ECU (estimator initialised, TVAL may act) on a virtual bus: the app, the
+    bench's end of the bus, its counters and the commands sent while warming up."""
+    ecu = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    bench = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    try:
+        app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
+        counters: dict[str, int] = {}
+        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
+        yield app, bench, counters, [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
+    finally:
+        ecu.shutdown()
+        bench.shutdown()
+
+
 def _settings(f, examples=EXAMPLES):
     f = settings(
         max_examples=examples,
@@ -99,14 +116,7 @@ def _settings(f, examples=EXAMPLES):
     keep_inputs=st.booleans(),
 )
 def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, keep_inputs):
-    ecu = can.Bus(interface="virtual", channel="fuzz", preserve_timestamps=True)
-    bench = can.Bus(interface="virtual", channel="fuzz", preserve_timestamps=True)
-    try:
-        app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
-        counters: dict[str, int] = {}
-        # A running ECU: estimator initialised, TVAL may act.
-        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
-        out = [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
+    with warm_ecu("fuzz") as (app, bench, counters, out):
         for j, batch in enumerate(batches):
             k = WARM_CYCLES + j
             if keep_inputs:  # the real inputs go on among the garbage
@@ -121,9 +131,6 @@ def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, k
         assert app.counters.step_errors == 0 and app.counters.encode_errors == 0
         assert app.counters.send_errors == 0
         check_safe(out)
-    finally:
-        ecu.shutdown()
-        bench.shutdown()
 
 
 @st.composite
@@ -152,13 +159,7 @@ def test_stale_and_repeated_frames_are_never_taken_whatever_they_carry(data, cyc
     """After every genuine frame, any number of intact frames whose counters repeat it or
     lag it by up to 7 (the stale pair c-1, c among them): the monitor keeps the genuine
     content, and every command stays safe."""
-    ecu = can.Bus(interface="virtual", channel="fuzz-stale", preserve_timestamps=True)
-    bench = can.Bus(interface="virtual", channel="fuzz-stale", preserve_timestamps=True)
-    try:
-        app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
-        counters: dict[str, int] = {}
-        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
-        out = [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
+    with warm_ecu("fuzz-stale") as (app, bench, counters, out):
         for j in range(cycles):
             k = WARM_CYCLES + j
             send_inputs(bench, k, counters)
@@ -177,6 +178,3 @@ def test_stale_and_repeated_frames_are_never_taken_whatever_they_carry(data, cyc
             assert driver["ACCEL_REQUEST"] == 0.5 and driver["BRAKE_PEDAL_PRESSED"] == 0
         assert app.counters.step_errors == 0 and app.counters.encode_errors == 0
         check_safe(out)
-    finally:
-        ecu.shutdown()
-        bench.shutdown()

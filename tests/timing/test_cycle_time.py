@@ -135,23 +135,15 @@ def test_bad_traces_and_rates_are_refused_with_the_reason(tmp_path, capsys):
 
 
 @pytest.mark.timing_strict
-def test_p99_cpu_time_stays_below_the_period_at_a_small_configuration():
+def test_p99_stays_below_the_period_at_a_small_configuration():
     """Generous on purpose: catches a gross regression (a cycle that no longer fits its
-    period at 300 particles). On the cycle thread's CPU time, which does not count the
-    time other processes held the CPU; still a speed figure, so not in the default run
-    (``tval-ecu timing`` prints it)."""
+    period at 300 particles), on the cycle thread's CPU time and on the wall clock (a
+    machine busy with other work preempts cycles); a speed figure, so not in the default
+    run (``tval-ecu timing`` prints both)."""
     config = with_particles(default_config(), 300)
     result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=1000)
     report = timing_report(result)
     assert report["cpu"]["p99_us"] < report["period_us"], report["cpu"]
-
-
-@pytest.mark.timing_strict
-def test_p99_stays_below_the_period_at_a_small_configuration():
-    """The same on the wall clock: a machine busy with other work preempts cycles."""
-    config = with_particles(default_config(), 300)
-    result = run_timing(DB, config, read_trace(REFERENCE, DB), cycles=1000)
-    report = timing_report(result)
     assert report["total"]["p99_us"] < report["period_us"], report["total"]
 
 
