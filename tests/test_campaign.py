@@ -302,22 +302,25 @@ def test_ctrl_c_keeps_the_finished_runs_and_writes_their_tables(tmp_path):
         stderr=subprocess.PIPE,
         env=env,
     )
+    assert proc.stderr is not None
+    seen = b""
     try:
-        deadline = time.monotonic() + 600
-        while time.monotonic() < deadline and proc.poll() is None:
-            if list(out.glob("runs/*/summary.json")):
+        # Off a terminal the campaign prints a line at the start and one as each run
+        # ends: interrupt once the first run is reported (the line, not its folder, so
+        # that the test does not race the progress printer).
+        for line in iter(proc.stderr.readline, b""):
+            seen += line
+            if b"[1/4] " in line:
                 break
-            time.sleep(0.2)
-        assert list(out.glob("runs/*/summary.json")), "no run finished"
+        assert b"[1/4] " in seen, seen.decode()[-2000:]
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
+    err = seen + err
     assert proc.returncode == 130, err.decode()[-2000:]
-    # Off a terminal: a line at the start (before the first run ends) and one per run.
     assert b"small: 4 runs to do (0 of 4 complete before)" in err
-    assert b"[1/4] " in err
     runs, _ = read_tables(out)
     statuses = runs.column("status").to_pylist()
     assert statuses.count("ok") >= 1 and "not run" in statuses
