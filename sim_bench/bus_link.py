@@ -360,6 +360,9 @@ class BusLink:
             out["ecu_unknown_frames"] = r.unknown_frames
             out["ecu_overruns"] = r.loop.overruns
             out["ecu_missed_deadlines"] = r.loop.missed_deadlines
+            # From the ECU's first deadline (before the bench's clock started) to the
+            # moment it saw the stop (after the bench's last tick).
+            out["ecu_run_s"] = (r.loop.stop_ns - r.loop.start_ns) / 1e9
         dropped = 0 if self._dropper is None else self._dropper.dropped
         if counters is not None:
             cycles = max(counters.cycles, 1)

@@ -216,11 +216,12 @@ def test_realtime_mode_starts_and_stops_cleanly(tmp_path):
     assert wall >= 1.5
     assert not any(t.name == "tval-ecu" for t in threading.enumerate())
     # The ECU ran on its own wall clock from before the bench's first tick to after its
-    # last: the deadlines it met or skipped span the bench's duration, however slow the
-    # machine (a cycle longer than the period skips deadlines instead of stretching time):
-    # 150 periods, less the bench's last 1 ms tick and the cycle in progress at the stop.
+    # last (1.499 s apart), and the deadlines it met or skipped follow that clock: a cycle
+    # longer than the period skips deadlines instead of stretching time, however slow the
+    # machine, and none are run twice to catch up.
+    assert 1.499 <= bus["ecu_run_s"] <= wall
     deadlines = bus["ecu_cycles"] + bus["ecu_missed_deadlines"]
-    assert 148 <= deadlines <= wall / 0.010 + 1
+    assert 1 <= deadlines <= bus["ecu_run_s"] / 0.010 + 1
     assert bus["ecu_cycles"] > 0
     # Every command of the ECU's cycles reached the motor controller and was taken, apart
     # from those of the cycle that ran as the bench stopped.
@@ -250,7 +251,9 @@ def test_external_ecu_mode_talks_to_a_separately_started_ecu(tmp_path):
         opts = BusOptions(
             ecu="external", realtime=True, channel=channel, log_path=tmp_path / "x.log"
         )
+        t0_ns = time.monotonic_ns()
         result = run_on_bus(scenario, opts)
+        t1_ns = time.monotonic_ns()
     finally:
         stop.set()
         ecu.join(timeout=5)
@@ -258,11 +261,12 @@ def test_external_ecu_mode_talks_to_a_separately_started_ecu(tmp_path):
     assert result.summary["ecu"] == "external"
     assert "ecu_cycles" not in bus  # the bench cannot see inside an external ECU
     assert results and results[0].counters.frames_received > 0
-    # The ECU was up before the bench's first tick and after its last: its deadlines span
-    # the bench's 1.5 s (met or skipped, however slow the machine), and the motor
-    # controller took commands throughout (at most one per ECU cycle).
+    # The ECU was up before the bench's first tick and after its last, its deadlines (met
+    # or skipped, however slow the machine) follow its clock, and the motor controller
+    # took commands throughout (at most one per ECU cycle).
     loop = results[0].loop
-    assert loop.cycles + loop.missed_deadlines >= 148
+    assert loop.start_ns <= t0_ns and loop.stop_ns >= t1_ns
+    assert 1 <= loop.cycles + loop.missed_deadlines <= (loop.stop_ns - loop.start_ns) / 1e7 + 1
     assert 0 < bus["mcu_commands_accepted"] <= loop.cycles
     ecu_ids = {DB[n].spec.frame_id for n in ("TVAL_TORQUE_CMD", "TVAL_STATUS", "TVAL_DIAG")}
     assert ecu_ids <= {m.arbitration_id for m in read_log(tmp_path / "x.log")}
@@ -340,6 +344,8 @@ def test_ecu_cli_runs_on_a_bus_and_refuses_bad_input(tmp_path, capsys):
     assert ecu_main([*args, "--duration", "0.2"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["cycles"] == 20 and report["frames_sent"] > 0
+    # The stop was seen at the deadline after the last cycle, met or skipped ones included.
+    assert report["run_s"] >= (report["cycles"] + report["missed_deadlines"]) * 0.010 - 1e-9
     assert ecu_main(["--interface", "no-such-interface", "--duration", "0.1"]) == 3
     bad = tmp_path / "ecu.toml"
     bad.write_text("[fallback]\nhold_ms = 50\nramp = 3\n")

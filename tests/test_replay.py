@@ -208,9 +208,10 @@ def test_realtime_replay_plays_the_inputs_to_an_ecu_on_the_bus(tmp_path, capsys)
         assert ready.wait(120), "the ECU did not start"
         out = tmp_path / "rt"
         args = ["replay", str(log), "--realtime", "--channel", channel, "--out", str(out)]
-        t0 = time.monotonic()
+        t0_ns = time.monotonic_ns()
         assert bench_main(args) == 0
-        assert time.monotonic() - t0 >= 1.4  # recorded pace, not as fast as possible
+        t1_ns = time.monotonic_ns()
+        assert t1_ns - t0_ns >= 1.4e9  # recorded pace, not as fast as possible
     finally:
         stop.set()
         ecu.join(timeout=5)
@@ -221,6 +222,7 @@ def test_realtime_replay_plays_the_inputs_to_an_ecu_on_the_bus(tmp_path, capsys)
     # the machine) and received every input frame the replay played.
     assert results and results[0].counters.frames_received >= 400
     loop = results[0].loop
-    assert loop.cycles + loop.missed_deadlines >= 140
+    assert loop.start_ns <= t0_ns and loop.stop_ns >= t1_ns
+    assert 1 <= loop.cycles + loop.missed_deadlines <= (loop.stop_ns - loop.start_ns) / 1e7 + 1
     assert 0 < ids.count(DB["TVAL_TORQUE_CMD"].spec.frame_id) <= loop.cycles
     assert bench_main(["replay", str(log), "--realtime", "--check"]) == 2

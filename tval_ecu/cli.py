@@ -284,6 +284,7 @@ def _main(argv: Sequence[str] | None) -> int:
                 "cycles": result.loop.cycles,
                 "overruns": result.loop.overruns,
                 "missed_deadlines": result.loop.missed_deadlines,
+                "run_s": (result.loop.stop_ns - result.loop.start_ns) / 1e9,
                 "frames_received": c.frames_received,
                 "frames_sent": c.frames_sent,
                 "send_errors": c.send_errors,

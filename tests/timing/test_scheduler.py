@@ -45,6 +45,7 @@ def test_simulated_clock_loop_calls_body_on_every_deadline_and_counts_overruns()
         deadlines.append(deadline_ns)
 
     overruns: list[int] = []
+    started: list[tuple[int, int]] = []  # (first deadline, cycles run by then)
     stats = run_fixed_rate(
         clock,
         PERIOD,
@@ -52,6 +53,7 @@ def test_simulated_clock_loop_calls_body_on_every_deadline_and_counts_overruns()
         lambda: len(deadlines) >= 20,
         start_ns=1_000,
         on_overrun=lambda s: overruns.append(s.overruns),
+        on_start=lambda start_ns: started.append((start_ns, len(deadlines))),
     )
     expected = [1_000 + k * PERIOD for k in range(6)]  # cycles 0..5
     expected += [1_000 + k * PERIOD for k in range(8, 12)]  # cycle 5 ran 2.5 periods
@@ -59,6 +61,11 @@ def test_simulated_clock_loop_calls_body_on_every_deadline_and_counts_overruns()
     assert deadlines == expected
     assert stats.cycles == 20 and stats.overruns == 2 and stats.missed_deadlines == 3
     assert overruns == [1, 2]
+    assert started == [(1_000, 0)]
+    # The stop was seen at deadline 23, the one after the last cycle's; met and missed
+    # deadlines together span the loop's run exactly.
+    assert (stats.start_ns, stats.stop_ns) == (1_000, 1_000 + 23 * PERIOD)
+    assert stats.cycles + stats.missed_deadlines == (stats.stop_ns - stats.start_ns) // PERIOD
     assert gc.isenabled()  # restored after the loop
 
 

@@ -42,10 +42,12 @@ def run_ecu_realtime(
     """Run the ECU on ``interface``/``channel`` until ``stop`` is set or for ``duration_ns``.
 
     With ``duration_ns`` the ECU runs ``duration_ns // period`` cycles. ``ready`` (if
-    given) is set once the bus is open and the application built, just before the first
-    cycle: a bench or test that starts the ECU in a thread waits on it, as a HIL rig
-    waits for the ECU to boot, so that the ECU's start-up time (JIT cache loading, which
-    takes seconds on a slow machine) is not counted as missed cycles. ``on_ready`` (if
+    given) is set once the bus is open, the application built and the first deadline
+    fixed (after the loop's garbage collection, which takes tens of milliseconds in a
+    large process), just before the first cycle: a bench or test that starts the ECU in
+    a thread waits on it, as a HIL rig waits for the ECU to boot, so that the ECU's
+    start-up time (JIT cache loading, which takes seconds on a slow machine) is not
+    counted as missed cycles. ``on_ready`` (if
     given) is called at the same moment: ``tval-ecu`` says it is running only then, so a
     bus that cannot be opened gives its error alone.
 
@@ -63,10 +65,12 @@ def run_ecu_realtime(
         def should_stop() -> bool:
             return stop.is_set() or (max_cycles is not None and app.counters.cycles >= max_cycles)
 
-        if ready is not None:
-            ready.set()
-        if on_ready is not None:
-            on_ready()
+        def started(_start_ns: int) -> None:
+            if ready is not None:
+                ready.set()
+            if on_ready is not None:
+                on_ready()
+
         loop = run_fixed_rate(
             clock,
             config.period_ns,
@@ -74,6 +78,7 @@ def run_ecu_realtime(
             should_stop,
             gc_slack_ns=config.gc_slack_ns,
             on_overrun=lambda s: app.note_overrun(s.overruns),
+            on_start=started,
         )
     finally:
         bus.shutdown()

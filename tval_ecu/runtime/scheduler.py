@@ -58,6 +58,8 @@ class LoopStats:
     overruns: int
     missed_deadlines: int
     gc_runs: int
+    start_ns: int  # the first deadline
+    stop_ns: int  # the clock when the stop was seen (before the cycle it would have run)
 
 
 def run_fixed_rate(
@@ -69,6 +71,7 @@ def run_fixed_rate(
     start_ns: int | None = None,
     gc_slack_ns: int = 2_000_000,
     on_overrun: Callable[[FixedRateScheduler], None] | None = None,
+    on_start: Callable[[int], None] | None = None,
 ) -> LoopStats:
     """Call ``body(deadline_ns)`` once per period until ``should_stop()``.
 
@@ -88,6 +91,9 @@ def run_fixed_rate(
         Minimum slack before the next deadline for a young-generation GC run.
     on_overrun
         Called after a cycle that overran (the scheduler has the counts).
+    on_start
+        Called with the first deadline once the GC is prepared, before the first cycle:
+        whoever waits for the loop to run (a bench's clock) starts after that deadline.
     """
     gc_was_enabled = gc.isenabled()
     gc.collect()
@@ -96,9 +102,12 @@ def run_fixed_rate(
     gc_runs = 0
     sched = FixedRateScheduler(period_ns, clock.now_ns() if start_ns is None else start_ns)
     try:
+        if on_start is not None:
+            on_start(sched.start_ns)
         while True:
             clock.sleep_until_ns(sched.deadline_ns)
             if should_stop():
+                stop_ns = clock.now_ns()
                 break
             body(sched.deadline_ns)
             if sched.complete(clock.now_ns()) and on_overrun is not None:
@@ -110,4 +119,6 @@ def run_fixed_rate(
         gc.unfreeze()
         if gc_was_enabled:
             gc.enable()
-    return LoopStats(sched.cycles, sched.overruns, sched.missed_deadlines, gc_runs)
+    return LoopStats(
+        sched.cycles, sched.overruns, sched.missed_deadlines, gc_runs, sched.start_ns, stop_ns
+    )
