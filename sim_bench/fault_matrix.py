@@ -4,7 +4,7 @@ Each kind runs once on a short closed-loop run, injected in two windows; the fig
 what the ECU flagged and how fast it fell back and recovered.
 
 ``python -m sim_bench.fault_matrix [--particles N] [--json FILE]`` runs it and prints the
-table (the test ``tests/test_fault_matrix.py`` asserts on the same figures). For each
+table (the test ``tests/sim_bench/test_fault_matrix.py`` asserts on the same figures). For each
 injection window [a, b) the figures are, from the bench's time series (what the motor
 controller received and applied):
 

@@ -51,7 +51,7 @@ Wheels (eq. wheeldyn, tforce, magic, slip):
 
 Integration
 -----------
-Fixed step ``substep_ns`` (default 2 ms; ``tests/test_plant.py`` shows the bench figures
+Fixed step ``substep_ns`` (default 2 ms; ``tests/sim_bench/test_plant.py`` shows the bench figures
 agree with a 0.25 ms step). The wheel spin equations are stiff: their time
 constant I_w U / (R^2 F_z dmu/dkappa) is about 0.3 ms at 2 m/s on dry asphalt and shorter
 still as U falls. They are integrated with a **linearised backward-Euler (Rosenbrock-Euler) step**,

@@ -22,7 +22,7 @@ the nominal load F_z0):
 so B(F_z) = B (1 + s_K df_z) / (1 - s_D df_z); s_D is the scenario's
 ``load_sensitivity`` and s_K its ``stiffness_load_sensitivity``. With s_D = s_K = 0 this
 is the ECU's formula: the kernel below repeats :func:`tval_ecu.core.tyre.mu_and_slope`'s
-arithmetic operation for operation, and ``tests/test_plant_truth.py`` checks
+arithmetic operation for operation, and ``tests/sim_bench/test_plant_truth.py`` checks
 the two bit for bit, so that a scenario without a ``[plant]`` table runs the paper's
 idealised case exactly. The slip relaxation (first-order lag of the slip the force sees)
 is integrated by the plant (:mod:`sim_bench.plant`).

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import can
 import numpy as np
 
@@ -11,6 +13,10 @@ from tval_ecu.can.dbc import SignalValue, load_database
 from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.tyre import ArrayLike, MagicFormula
 from tval_ecu.runtime.app import EcuApp
+
+#: The repository's root, and the committed reference trace (``tests/data``).
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE_TRACE = REPO / "tests" / "data" / "reference.log.gz"
 
 DB = load_database()
 #: The ECU's base period (ns).

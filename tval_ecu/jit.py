@@ -15,7 +15,7 @@ check, so every kernel is compiled with
   not on one without, nor under ``NUMBA_CPU_NAME=generic``); with ``reassoc`` it
   re-orders sums by the vector width; ``arcp`` would allow reciprocal estimates, whose
   bits differ between CPU makers. The filter also relies on NaN and inf propagating
-  (``nnan``, ``ninf``). ``tests/test_determinism.py`` runs the bench with the host's
+  (``nnan``, ``ninf``). ``tests/system/test_determinism.py`` runs the bench with the host's
   and a generic CPU's code and checks every recorded bit;
 - the arctangent, sine and cosine below as polynomials instead of ``math.atan`` and
   ``math.sin`` (which numba calls once per element), and as few divisions as the

@@ -26,8 +26,8 @@ the moves: their 24-bit resolution and the normals' tail, cut at
 draw), are far below what the filter resolves, and in float32 they cost half as much
 (100,000 normals in about 80 us here).
 
-``tests/test_noise.py`` checks the moments, the distribution (Kolmogorov-Smirnov) and the
-independence of neighbouring draws and of keys.
+``tests/tval_ecu/core/test_noise.py`` checks the moments, the distribution
+(Kolmogorov-Smirnov) and the independence of neighbouring draws and of keys.
 """
 
 from __future__ import annotations

@@ -216,7 +216,7 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
     calls this before its first cycle. It goes through the same code paths as a cycle
     (a filter step that resamples and one that moves, a DCEE choice, the friction at a
     slip), so every kernel is called with the argument types the cycle uses
-    (``tests/test_jit.py`` checks that none is left out).
+    (``tests/tval_ecu/core/test_jit.py`` checks that none is left out).
     """
     model = LongitudinalModel(vehicle)
     params = EstimatorParams(n_particles=64, resample_threshold=1.0)

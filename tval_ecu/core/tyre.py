@@ -121,7 +121,7 @@ def mu_and_slope_1(
     The same equations, with :func:`.jit.atan_and_slope` and :func:`.jit.sin_cos`, in the
     floating-point type of ``c``, for C <= 2 (:func:`.jit.sin_cos`'s range; the prior's C
     is at most 1.7). mu and its slope are within 1e-9 of numpy's ``arctan`` and ``sin``
-    in float64 for the prior's parameters (``tests/test_jit.py``).
+    in float64 for the prior's parameters (``tests/tval_ecu/core/test_jit.py``).
     """
     atan_phi, d_atan_phi, dphi = _atan_phi(kappa, B, E, c)
     return _mu_slope(atan_phi, d_atan_phi, dphi, C, D, c)

@@ -46,8 +46,8 @@ They run in one compiled kernel (:func:`_rollouts_kernel`, with
 polynomials, :data:`~tval_ecu.jit.F32`). Over seven steps of 1,000 diffuse particles
 at 2, 12 and 30 m/s the predicted rear slip differs from a float64 rollout by 1.6e-7 to
 1.1e-6 (p99; 2.9e-5 at most, at 2 m/s) and the friction by under 6e-6;
-``tests/test_controller.py`` checks that the choice and the predicted variance are those
-of float64 rollouts.
+``tests/tval_ecu/core/controller/test_controller.py`` checks that the choice and the
+predicted variance are those of float64 rollouts.
 
 Two choices the paper leaves open, measured in ``docs/controller.md``:
 

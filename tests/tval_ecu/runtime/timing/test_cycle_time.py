@@ -3,11 +3,11 @@ generous regression check, and the budget itself under ``-m timing_strict``."""
 
 import gzip
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.helpers import REFERENCE_TRACE
 from tval_ecu.can.dbc import load_database
 from tval_ecu.can.trace import read_trace
 from tval_ecu.cli import main as ecu_main
@@ -24,7 +24,7 @@ from tval_ecu.runtime.timing import (
 )
 
 DB = load_database()
-REFERENCE = Path(__file__).resolve().parents[1] / "data" / "reference.log.gz"
+REFERENCE = REFERENCE_TRACE
 STAT_KEYS = {"p50_us", "p99_us", "p999_us", "max_us"}
 
 

@@ -27,6 +27,7 @@ from sim_bench.sensors import SensorConfig, SensorModel
 from sim_bench.surfaces import BUILTIN_SURFACES
 from sim_bench.tyre import load_scaled
 from sim_bench.tyre import mu_and_slope as bench_mu_and_slope
+from tests.helpers import REPO
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.tyre import MagicFormula
 from tval_ecu.core.tyre import mu_and_slope as ecu_mu_and_slope
@@ -37,7 +38,6 @@ DRY = BUILTIN_SURFACES["dry"].tyre
 ICE = BUILTIN_SURFACES["ice"].tyre
 STEP_NS = 2_000_000
 H_S = STEP_NS * 1e-9
-REPO = Path(__file__).resolve().parents[1]
 
 
 def _plant(config: PlantConfig, vehicle=VEHICLE, step_ns: int = STEP_NS) -> VehiclePlant:

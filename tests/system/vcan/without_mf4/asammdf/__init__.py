@@ -6,4 +6,4 @@ alone takes tens of seconds per process. python-can treats this ImportError as M
 being installed.
 """
 
-raise ImportError("asammdf is not loaded in the vcan guest (tests/vcan/without_mf4)")
+raise ImportError("asammdf is not loaded in the vcan guest (tests/system/vcan/without_mf4)")

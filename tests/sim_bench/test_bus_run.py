@@ -9,7 +9,6 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Any
 
 import can
@@ -26,6 +25,7 @@ from sim_bench.figures import BENCH_FIGURES, ECU_FIGURES
 from sim_bench.nodes import BenchSetupError
 from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
+from tests.helpers import REPO
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
 from tval_ecu.cli import main as ecu_main
 from tval_ecu.config import default_config, with_particles, with_policy
@@ -36,7 +36,6 @@ from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
 DB = load_database()
 # Typed as Any: cantools returns a union of database kinds and of decode results.
 CANTOOLS: Any = cantools.database.load_file(DEFAULT_DBC_PATH, strict=True)
-REPO = Path(__file__).resolve().parents[1]
 TICK_S = 0.01
 
 

@@ -32,9 +32,9 @@ import can
 import cantools
 import pytest
 
+from tests.helpers import REPO
 from tval_ecu.can.dbc import DEFAULT_DBC_PATH, load_database
 
-REPO = Path(__file__).resolve().parents[1]
 DB = load_database()
 SLOW = 5
 PERIOD_S = 0.01 * SLOW
@@ -61,7 +61,7 @@ def generic_kernels(tmp_path_factory):
 
     The guest's emulated CPU is not the host's, so numba would compile every kernel
     again there, under emulation (minutes); code for the generic CPU is valid on both,
-    and its results are the same bits (``tests/test_determinism.py``). A short bench
+    and its results are the same bits (``tests/system/test_determinism.py``). A short bench
     run with its internal ECU calls every kernel with the types the guest's processes
     use. Returns the environment entries that point the guest at the cache.
     """
@@ -92,7 +92,7 @@ def _guest(tmp_path, *command, env=None, timeout=420):
         )
         return result, out
     # No MF4 in the guest: python-can's import of asammdf costs tens of seconds there.
-    extra.setdefault("PYTHONPATH", str(REPO / "tests" / "vcan" / "without_mf4"))
+    extra.setdefault("PYTHONPATH", str(REPO / "tests" / "system" / "vcan" / "without_mf4"))
     cmd = [str(REPO / "scripts" / "vcan-qemu"), "--timeout", str(timeout), "--memory", "1024"]
     cmd += ["--out", str(out), "--", "env", *(f"{k}={v}" for k, v in extra.items()), *command]
     result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout + 60)
@@ -100,7 +100,7 @@ def _guest(tmp_path, *command, env=None, timeout=420):
 
 
 def test_every_tval_frame_crosses_a_real_vcan0_and_decodes(tmp_path):
-    result, out = _guest(tmp_path, sys.executable, "tests/vcan/roundtrip.py")
+    result, out = _guest(tmp_path, sys.executable, "tests/system/vcan/roundtrip.py")
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"{len(DB.specs)} frames through vcan0" in result.stdout
     dbc: Any = cantools.database.load_file(DEFAULT_DBC_PATH, strict=True)
@@ -154,7 +154,7 @@ def test_ecu_and_bench_in_two_processes_on_vcan0_with_candump_and_cansend(
     result, out = _guest(
         tmp_path,
         "sh",
-        "tests/vcan/closed_loop.sh",
+        "tests/system/vcan/closed_loop.sh",
         sys.executable,
         str(slow_dbc),
         str(config),

@@ -6,7 +6,7 @@ must never raise, never count a step error, and never send an unsafe or malforme
 Bounded in CI: ``TVAL_FUZZ_EXAMPLES`` examples (default 150), derandomized so a run is
 reproducible; ``TVAL_FUZZ_SEED=N`` draws a different, still reproducible, set. For a
 longer campaign: ``TVAL_FUZZ_EXAMPLES=20000 TVAL_FUZZ_SEED=$RANDOM pytest
-tests/test_fuzz.py``.
+tests/tval_ecu/runtime/test_fuzz.py``.
 """
 
 import contextlib

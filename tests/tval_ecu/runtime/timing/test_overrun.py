@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from tests.helpers import DB, P, received, run_cycles, send_inputs
-from tests.test_step import PARAMS, inputs
+from tests.tval_ecu.core.test_step import PARAMS, inputs
 from tval_ecu.can import frames
 from tval_ecu.config import default_config
 from tval_ecu.core.controller.tval import TvalPolicy

@@ -4,13 +4,12 @@ import dataclasses
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import can
 import pytest
 from threadpoolctl import threadpool_info
 
-from tests.helpers import DB, P, received, run_cycles, send_inputs
+from tests.helpers import DB, REPO, P, received, run_cycles, send_inputs
 from tval_ecu.can import frames
 from tval_ecu.cli import main as ecu_main
 from tval_ecu.config import default_config, with_particles
@@ -143,7 +142,7 @@ def test_outputs_do_not_depend_on_the_number_of_blas_threads():
     filter's weighted means are dot products that OpenBLAS would split over its threads,
     and their sums (so the frames and the belief) would depend on the machine's cores."""
     results = []
-    root = Path(__file__).resolve().parents[1]
+    root = REPO
     for threads in ("1", "2"):
         env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "PYTHONPATH": str(root)}
         done = subprocess.run(

@@ -22,6 +22,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tests.helpers import REPO
+
 pytestmark = pytest.mark.slow
 
 
@@ -32,7 +34,7 @@ def _host_numpy_features() -> str:
     return " ".join(f for f in umath.__cpu_dispatch__ if has.get(f, False))
 
 
-SCENARIOS = Path(__file__).resolve().parents[1] / "sim_bench" / "data" / "scenarios"
+SCENARIOS = REPO / "sim_bench" / "data" / "scenarios"
 
 
 def _scenario(folder: Path) -> Path:

@@ -10,11 +10,12 @@ import pytest
 
 from sim_bench.cli import main as bench_main
 from sim_bench.replay import side_file
+from tests.helpers import REFERENCE_TRACE
 from tval_ecu.can.dbc import load_database
 from tval_ecu.can.trace import TraceError, read_trace
 
 DB = load_database()
-REFERENCE = Path(__file__).parent / "data" / "reference.log.gz"
+REFERENCE = REFERENCE_TRACE
 
 
 def run_bench(tmp_path: Path, log_name: str, seconds: float = 3.0) -> Path:

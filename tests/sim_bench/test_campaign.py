@@ -24,6 +24,7 @@ from sim_bench.campaign import (
     run_campaign,
 )
 from sim_bench.cli import main as bench_main
+from tests.helpers import REPO
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -145,7 +146,7 @@ def test_run_ids_are_stable_and_follow_the_configuration(tmp_path):
     # Each part of the configuration is in the id: seed, policy, scenario text.
     assert len({(j.seed, j.policy) for j in a.jobs}) == len({j.id for j in a.jobs}) == 4
     (tmp_path / "s.toml").write_text(
-        (Path(__file__).resolve().parents[1] / "sim_bench/data/scenarios/short-mixed.toml")
+        (REPO / "sim_bench/data/scenarios/short-mixed.toml")
         .read_text()
         .replace("seed = 7", "seed = 8")
     )
@@ -327,7 +328,7 @@ def test_ctrl_c_keeps_the_finished_runs_and_writes_their_tables(tmp_path):
 
 
 def test_the_shipped_holdout_campaign_loads():
-    spec = load_spec(Path(__file__).resolve().parents[1] / "sim_bench/data/campaigns/holdout.toml")
+    spec = load_spec(REPO / "sim_bench/data/campaigns/holdout.toml")
     assert len(spec.jobs) == 32
     assert {j.scenario for j in spec.jobs} == {
         "eudc-mixed",

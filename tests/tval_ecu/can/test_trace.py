@@ -17,6 +17,7 @@ import tval_ecu.can.trace as trace_module
 from sim_bench.buslog import FrameLog
 from sim_bench.cli import main as bench_main
 from sim_bench.replay import side_file, write_side_file
+from tests.helpers import REFERENCE_TRACE
 from tval_ecu.can.dbc import load_database
 from tval_ecu.can.trace import (
     MAX_BLF_OBJECT_BYTES,
@@ -31,7 +32,7 @@ from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.feed import MAX_CYCLES, InputFeeder
 
 DB = load_database()
-REFERENCE = Path(__file__).parent / "data" / "reference.log.gz"
+REFERENCE = REFERENCE_TRACE
 REF_LINES = gzip.decompress(REFERENCE.read_bytes()).decode().splitlines(keepends=True)
 WHEELS = "1A0#05304A288934D123"  # WHEEL_SPEEDS, an ECU input of the DBC's length
 CMD = "100#0380381127E2449C"  # TVAL_TORQUE_CMD, an ECU output

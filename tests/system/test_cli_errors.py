@@ -15,12 +15,12 @@ import pytest
 
 from sim_bench import cli as bench_cli
 from sim_bench.cli import main as bench_main
+from tests.helpers import REFERENCE_TRACE, REPO
 from tval_ecu.cli import main as ecu_main
 from tval_ecu.cli_args import EXIT_BROKEN_PIPE, ArgumentError, check_output_dir, check_output_file
 from tval_ecu.config import config_to_dict, default_config
 
-REPO = Path(__file__).resolve().parents[1]
-REFERENCE = Path(__file__).parent / "data" / "reference.log.gz"
+REFERENCE = REFERENCE_TRACE
 DEEP_TOML = "a = " + "[" * 5000 + "]" * 5000 + "\n"
 DEEP_JSON = "[" * 5000 + "]" * 5000
 TOO_MANY = r"2000000000 must be in 10\.\.1000000 \(at most 100 times the default"
