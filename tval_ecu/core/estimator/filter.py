@@ -59,6 +59,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu import jit
+from tval_ecu.core.estimator.belief import N_DIMS, N_STATES, PARAM_ROWS, STATE_ROWS, Belief, Row
 from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
 from tval_ecu.core.estimator.smc import (
     add_log_likelihood,
@@ -76,12 +77,6 @@ from tval_ecu.core.prior import PRIOR_BOX
 
 FloatArray = npt.NDArray[np.float64]
 
-N_DIMS = 7
-N_STATES = 3
-STATE_ROWS = slice(0, N_STATES)
-PARAM_ROWS = slice(3, 7)
-#: Row of D in the particle array.
-D_ROW = 5
 _BOX = np.array(list(PRIOR_BOX.values()))  # (7, 2): low, high per dimension
 #: Bounds of the likelihood's check, per row from the first: for the update the states
 #: finite (the parameters cannot leave the box, and the measurements only see the
@@ -143,6 +138,8 @@ class Measurements:
 class Estimate:
     """What the filter knows after one step (means and variances are weighted)."""
 
+    belief: Belief
+    """The cloud after the step (resampled, if it was) with the mean below."""
     mean: FloatArray
     var: FloatArray
     mu_front: float
@@ -411,8 +408,9 @@ class ParticleFilter:
             c.resamples += 1
             resampled = True
 
-        d_mean, d_var = float(mean[D_ROW]), float(cov_diag[D_ROW])
+        d_mean, d_var = float(mean[Row.D]), float(cov_diag[Row.D])
         return Estimate(
+            belief=Belief(x, self._weights, mean),
             mean=mean,
             var=cov_diag,
             mu_front=mu_front,
