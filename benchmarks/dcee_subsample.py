@@ -30,7 +30,10 @@ from sim_bench.bus_link import BusOptions
 from sim_bench.runner import run_on_bus
 from sim_bench.scenario import load_scenario
 from tval_ecu.config import default_config, with_particles
-from tval_ecu.core.controller.dcee import DceeResult, dcee_action
+from tval_ecu.core.controller.dcee import DceeInput, DceeResult, dcee_action
+from tval_ecu.core.controller.tuning import TvalTuning
+from tval_ecu.core.estimator.belief import Belief
+from tval_ecu.core.estimator.model import LongitudinalModel
 
 
 def _ratio(r: DceeResult) -> float:
@@ -58,18 +61,19 @@ def main() -> None:
     records: dict[int, list[DceeResult]] = {m: [] for m in sizes}
     times: dict[int, list[int]] = {m: [] for m in sizes}
 
-    def compared(*a: Any) -> DceeResult:
+    def compared(
+        belief: Belief, inputs: DceeInput, used_tuning: TvalTuning, model: LongitudinalModel
+    ) -> DceeResult:
         used = None
         for m in sizes:
-            call = list(a)
-            call[-3] = m
+            sized = dataclasses.replace(used_tuning, dcee_particles=m)
             t0 = time.perf_counter_ns()
-            result = dcee_action(*call)
+            result = dcee_action(belief, inputs, sized, model)
             times[m].append(time.perf_counter_ns() - t0)
             records[m].append(result)
-            if m == a[-3]:
+            if m == used_tuning.dcee_particles:
                 used = result
-        return used if used is not None else dcee_action(*a)
+        return used if used is not None else dcee_action(belief, inputs, used_tuning, model)
 
     scenario = dataclasses.replace(load_scenario(args.scenario), duration_s=args.duration)
     with mock.patch.object(tval_module, "dcee_action", compared):

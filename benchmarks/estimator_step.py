@@ -23,7 +23,12 @@ import numpy as np
 
 from sim_bench.runner import run_offline
 from sim_bench.scenario import load_scenario
-from tval_ecu.core.estimator.filter import EstimatorParams, Measurements, ParticleFilter
+from tval_ecu.core.estimator.filter import (
+    EstimatorParams,
+    FilterState,
+    Measurements,
+    ParticleFilter,
+)
 from tval_ecu.core.estimator.model import LongitudinalModel
 
 
@@ -44,13 +49,14 @@ def _stream(scenario: str) -> tuple[list[Measurements], np.ndarray, list[str], A
 def _run(params: EstimatorParams, stream: Any, steps: int) -> tuple[np.ndarray, np.ndarray]:
     meas, torque, rain, vehicle = stream
     rng = np.random.Generator(np.random.SFC64(0))  # as the ECU's EcuState.initial
-    pf = ParticleFilter(LongitudinalModel(vehicle), params, rng)
-    pf.initialise(meas[0])
+    pf = ParticleFilter(LongitudinalModel(vehicle), params)
+    state = pf.initialise(FilterState.unstarted(rng), meas[0])
     times, resampled = [], []
     for k in range(1, min(steps, len(meas))):
         u = torque[k - 1]
         t0 = time.perf_counter_ns()
-        est = pf.step(meas[k], 0.5 * (u[0] + u[1]), 0.5 * (u[2] + u[3]), 0.01, rain[k - 1])
+        front_nm, rear_nm = 0.5 * (u[0] + u[1]), 0.5 * (u[2] + u[3])
+        est, state = pf.step(state, meas[k], front_nm, rear_nm, 0.01, rain[k - 1])
         times.append(time.perf_counter_ns() - t0)
         resampled.append(est.resampled)
     return np.array(times[50:]) / 1e3, np.array(resampled[50:])

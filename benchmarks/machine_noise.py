@@ -27,7 +27,9 @@ import time
 
 import numpy as np
 
-from tval_ecu.core.controller.dcee import dcee_action
+from tval_ecu.core.controller.dcee import DceeInput, dcee_action
+from tval_ecu.core.controller.tuning import TvalTuning
+from tval_ecu.core.estimator.belief import Belief
 from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.vehicle import load_vehicle
@@ -97,14 +99,15 @@ def main() -> None:
     limits = (-vehicle.max_brake_torque_nm, vehicle.max_drive_torque_nm)
     max_step = vehicle.max_torque_rate_nm_s * 0.01
 
+    belief = Belief(cloud, weights, cloud @ weights)
+    dcee_input = DceeInput(200.0, 0.5, fz_r, 0.04, 0.01, limits, max_step, 0.05**2)
+    # The default tuning: increments 0, +-1, +-10, +-100 N m, 1000 particles, 4 / 3 steps.
+    tuning = TvalTuning()
+
     def workload() -> None:
         x[:3] = cloud[:3]
         model.predict(x, 200.0, 200.0, fz_f, fz_r, 0.01, out)
-        dcee_action(
-            cloud, weights, model, 200.0, 0.5, fz_r, 0.04, 0.01,
-            (0.0, 1.0, -1.0, 10.0, -10.0, 100.0, -100.0), limits, max_step, 0.05**2,
-            1000, 4, 3,
-        )  # fmt: skip
+        dcee_action(belief, dcee_input, tuning, model)
 
     times = np.empty(args.warmup + args.repetitions, dtype=np.int64)
     for k in range(times.size):

@@ -43,6 +43,7 @@ from tval_ecu.config import EcuConfig, default_config
 from tval_ecu.core.messages import TvalEstimate, TvalLearning, TvalSafety, TvalStatus
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
+from tval_ecu.runtime.process import prepare_process
 from tval_ecu.runtime.realtime import EcuRunResult, run_ecu_realtime
 
 FloatArray = npt.NDArray[np.float64]
@@ -197,6 +198,8 @@ class BusLink:
                 receive_own_messages=True,
                 preserve_timestamps=not o.realtime,
             )
+            if o.ecu == "internal":
+                prepare_process()  # the ECU runs in this process (tval_ecu.runtime.process)
             if o.ecu == "internal" and not o.realtime:
                 bus = open_bus(o.interface, o.channel)
                 if self.injector is not None and self.injector.drops_ecu_frames:

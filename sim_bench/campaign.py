@@ -129,6 +129,20 @@ RUN_COLUMNS: Final[tuple[tuple[str, pa.DataType], ...]] = (
     ("tval_package", pa.string()),
     ("tval_git_commit", pa.string()),
 )
+#: The last columns of ``cycles.parquet``, float64 (None where not a finite number):
+#: (column, key of the learning cycle in the run's ``summary.json``, ``tval.cycles``).
+_CYCLE_VALUES: Final = (
+    ("speed_m_s", "speed_end_m_s"),
+    ("d_true", "d_true"),
+    ("d_est", "d_end"),
+    ("d_std", "d_std_end"),
+    ("d_error_pct", "d_error_end_pct"),
+    ("d_error_over_std", "d_error_over_std_end"),
+    ("fmax_rear_error_over_std", "fmax_rear_error_over_std"),
+    ("identified_after_full_s", "identified_after_full_s"),
+    ("stop_dist_published_m", "stop_dist_min_end_m"),
+    ("stop_dist_true_m", "stop_dist_true_end_m"),
+)
 #: Columns of ``cycles.parquet``.
 CYCLE_COLUMNS: Final[tuple[tuple[str, pa.DataType], ...]] = (
     ("run_id", pa.string()),
@@ -139,16 +153,7 @@ CYCLE_COLUMNS: Final[tuple[tuple[str, pa.DataType], ...]] = (
     ("t_end_s", pa.float64()),
     ("full_weight", pa.bool_()),
     ("surface", pa.string()),
-    ("speed_m_s", pa.float64()),
-    ("d_true", pa.float64()),
-    ("d_est", pa.float64()),
-    ("d_std", pa.float64()),
-    ("d_error_pct", pa.float64()),
-    ("d_error_over_std", pa.float64()),
-    ("fmax_rear_error_over_std", pa.float64()),
-    ("identified_after_full_s", pa.float64()),
-    ("stop_dist_published_m", pa.float64()),
-    ("stop_dist_true_m", pa.float64()),
+    *((column, pa.float64()) for column, _ in _CYCLE_VALUES),
 )
 #: Columns that depend on the machine (left out when two campaigns' tables are compared):
 #: the run's simulation alone, and all the worker spent on it (reading the scenario,
@@ -771,16 +776,7 @@ def cycle_rows(job: RunJob, outcome: dict[str, Any] | None) -> list[dict[str, An
                 "t_end_s": c["t_end_s"],
                 "full_weight": c.get("t_full_s") is not None,
                 "surface": c["surface"],
-                "speed_m_s": _num(c.get("speed_end_m_s")),
-                "d_true": _num(c.get("d_true")),
-                "d_est": _num(c.get("d_end")),
-                "d_std": _num(c.get("d_std_end")),
-                "d_error_pct": _num(c.get("d_error_end_pct")),
-                "d_error_over_std": _num(c.get("d_error_over_std_end")),
-                "fmax_rear_error_over_std": _num(c.get("fmax_rear_error_over_std")),
-                "identified_after_full_s": _num(c.get("identified_after_full_s")),
-                "stop_dist_published_m": _num(c.get("stop_dist_min_end_m")),
-                "stop_dist_true_m": _num(c.get("stop_dist_true_end_m")),
+                **{column: _num(c.get(key)) for column, key in _CYCLE_VALUES},
             }
         )
     return rows

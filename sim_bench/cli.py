@@ -63,9 +63,10 @@ from sim_bench.scenario import (
 )
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import CanDatabase, DbcError, load_database
-from tval_ecu.can.trace import DEFAULT_MAX_GAP_S, Trace, TraceError, read_trace, skipped_text
+from tval_ecu.can.trace import Trace, TraceError, add_max_gap_argument, read_trace, skipped_text
 from tval_ecu.cli_args import (
     ArgumentError,
+    add_policy_argument,
     check_output_dir,
     check_output_file,
     quiet_broken_pipe,
@@ -82,8 +83,8 @@ from tval_ecu.config import (
     with_policy,
 )
 from tval_ecu.core.controller.tval import POLICY_NAMES, TvalPolicy
+from tval_ecu.core.vehicle import VehicleConfigError
 from tval_ecu.runtime.app import EcuSetupError
-from tval_ecu.vehicle import VehicleConfigError
 from tval_ecu.version import version_text
 
 INPUT_ERRORS = (
@@ -151,13 +152,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="particles of the internal ECU's estimator (default 10000); fewer is faster",
     )
-    run.add_argument(
-        "--tval-policy",
-        choices=POLICY_NAMES,
-        default=None,
-        help="internal ECU's controller: regulated (default: TVAL), always_on (torque "
-        "vectoring without regulation) or passive (driver only, estimator running)",
-    )
+    add_policy_argument(run, "internal ECU's controller: ")
     run.add_argument(
         "--baselines",
         action="store_true",
@@ -197,13 +192,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--sort", action="store_true", help="sort frames whose timestamps go backwards"
     )
-    rep.add_argument(
-        "--max-gap-s",
-        type=float,
-        default=DEFAULT_MAX_GAP_S,
-        help=f"longest time allowed between two frames of the trace (default: "
-        f"{DEFAULT_MAX_GAP_S:g} s; a longer gap is refused, not cycled through)",
-    )
+    add_max_gap_argument(rep)
     rep.add_argument(
         "--ecu-config",
         type=Path,

@@ -41,7 +41,7 @@ import numpy.typing as npt
 
 from sim_bench.plant_config import PlantConfig
 from sim_bench.tyre import SLIP_SPEED_FLOOR_M_S
-from tval_ecu.vehicle import VehicleParams
+from tval_ecu.core.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 

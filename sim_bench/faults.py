@@ -47,7 +47,6 @@ fault's index, so a run stays reproducible.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Final
@@ -59,6 +58,8 @@ from tval_ecu.can.bus import data_frame
 from tval_ecu.can.dbc import CanDatabase, FrameError, MessageCodec, SignalValue
 from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e, read_counter
 from tval_ecu.can.monitor import BEHIND
+from tval_ecu.core.messages import SURFACE_STATES
+from tval_ecu.tomlfile import parse_number
 
 NS_PER_S = 1_000_000_000
 
@@ -81,7 +82,6 @@ ECU_MESSAGES: Final = (
     "TVAL_LEARNING",
 )
 WHEELS: Final = ("FL", "FR", "RL", "RR")
-SURFACE_STATES: Final = ("dry", "rain", "snow")
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,14 +175,6 @@ class FaultSpec:
         return self.start_ns <= t_ns < self.end_ns
 
 
-def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise FaultConfigError(f"{where} = {value!r} must be a number")
-    if not math.isfinite(float(value)):
-        raise FaultConfigError(f"{where} = {value!r} must be finite")
-    return float(value)
-
-
 def parse_fault(entry: object, where: str) -> FaultSpec:
     """Check one ``[[fault]]`` table (module docstring) and build its :class:`FaultSpec`."""
     if not isinstance(entry, Mapping):
@@ -207,8 +199,8 @@ def parse_fault(entry: object, where: str) -> FaultSpec:
     for key in ("start_s", "duration_s"):
         if key not in entry:
             raise FaultConfigError(f"{where}.{key} is missing (seconds)")
-    start_s = _number(entry["start_s"], f"{where}.start_s")
-    duration_s = _number(entry["duration_s"], f"{where}.duration_s")
+    start_s = parse_number(entry["start_s"], f"{where}.start_s", FaultConfigError)
+    duration_s = parse_number(entry["duration_s"], f"{where}.duration_s", FaultConfigError)
     if not 0.0 <= start_s <= MAX_RUN_S:
         raise FaultConfigError(f"{where}.start_s = {start_s} must be in 0..{MAX_RUN_S:g} s")
     if not 0.0 < duration_s <= MAX_RUN_S:
@@ -230,7 +222,7 @@ def parse_fault(entry: object, where: str) -> FaultSpec:
             if isinstance(value, bool) or not isinstance(value, int):
                 raise FaultConfigError(f"{key} = {value!r} must be an integer")
         else:
-            value = _number(value, key)
+            value = parse_number(value, key, FaultConfigError)
         if p.lo is not None and p.hi is not None and not p.lo <= value <= p.hi:
             raise FaultConfigError(f"{key} = {value!r} must be in [{p.lo}, {p.hi}]")
         params[name] = value

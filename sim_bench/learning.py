@@ -58,7 +58,7 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.core.prior import PRIOR_BOX
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 

@@ -1,9 +1,10 @@
 """The bench's CAN nodes: sensor and driver nodes that send, the motor controller that obeys.
 
 Each transmitting node sends its message when the bench clock is a whole multiple of
-the message's DBC cycle time, with its own alive counter (CRC and counter applied by the
-codec, last). Values are clamped to the DBC range before encoding, as a real sensor
-saturates, and quantised by the signal's resolution.
+the message's DBC cycle time, with its own alive counter (a
+:class:`~tval_ecu.can.transmitter.Transmitter`; CRC and counter applied last). Values
+are clamped to the DBC range before encoding, as a real sensor saturates, and quantised
+by the signal's resolution.
 
 The motor controller (``BENCH_MCU``) monitors ``TVAL_TORQUE_CMD`` with the same receive
 monitor as the ECU and applies its torques (clamped to the vehicle's limits, and moved by
@@ -16,6 +17,8 @@ flags the fallback.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 import numpy.typing as npt
 from can import Message
@@ -26,6 +29,7 @@ from tval_ecu.can import frames
 from tval_ecu.can.bus import data_frame, feed
 from tval_ecu.can.dbc import CanDatabase, MessageCodec, SignalValue
 from tval_ecu.can.monitor import MonitorParams, ReceiveMonitor
+from tval_ecu.can.transmitter import Transmitter
 from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.core.messages import (
     DriverDemand,
@@ -39,7 +43,7 @@ from tval_ecu.core.messages import (
     TvalStatus,
     WheelSpeeds,
 )
-from tval_ecu.vehicle import VehicleParams
+from tval_ecu.core.vehicle import VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -62,13 +66,11 @@ class BenchSetupError(ValueError):
     """The scenario and the DBC do not fit together (for example sensor rates)."""
 
 
-class TxNode:
-    """One message a bench node sends: its codec and alive counter."""
+class TxNode(Transmitter):
+    """One message a bench node sends: its transmitter, DBC saturation and faults."""
 
     def __init__(self, codec: MessageCodec) -> None:
-        self.codec = codec
-        self.counter = 0
-        self.sent = 0
+        super().__init__(codec)
         #: Set by the bench when the scenario injects faults.
         self.injector: FaultInjector | None = None
         self._ranges = {s.name: (s.minimum, s.maximum) for s in codec.spec.signals}
@@ -82,19 +84,15 @@ class TxNode:
         """Whether the message is due at ``t_ns`` (a multiple of its cycle time)."""
         return t_ns % self.codec.spec.cycle_ns == 0
 
-    def frame(self, signals: dict[str, SignalValue], t_ns: int) -> Message:
+    def frame(self, signals: Mapping[str, SignalValue], t_ns: int) -> Message:
         """Encode one frame (counter and CRC last) stamped with ``t_ns``, faults applied."""
         inj = self.injector
         if inj is None:
-            data = self.codec.encode(signals, self.counter)
-        else:
-            name = self.codec.spec.name
-            signals = inj.signals(name, signals, t_ns)
-            data = self.codec.encode(signals, inj.counter(name, self.counter, t_ns))
-            data = inj.payload(self.codec, data, t_ns)
-        self.counter = (self.counter + 1) % 16
-        self.sent += 1
-        return data_frame(self.codec.spec.frame_id, data, t_ns)
+            return super().frame(signals, t_ns)
+        name = self.codec.spec.name
+        faulty = inj.signals(name, dict(signals), t_ns)
+        data = self.encode(faulty, inj.counter(name, self.counter, t_ns))
+        return data_frame(self.codec.spec.frame_id, inj.payload(self.codec, data, t_ns), t_ns)
 
 
 class SensorNodes:

@@ -124,7 +124,7 @@ from sim_bench.tyre import (
     slip_ratio,
 )
 from tval_ecu import jit
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 

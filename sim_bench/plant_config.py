@@ -37,7 +37,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Final
 
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 #: Tyre models of the plant.
 TYRE_MODELS: Final = ("shared", "own")

@@ -41,6 +41,7 @@ from tval_ecu.config import EcuConfig, EcuConfigError, config_from_dict, config_
 from tval_ecu.runtime.app import ECU_NODE, EcuApp
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 from tval_ecu.runtime.feed import InputFeeder, input_positions
+from tval_ecu.runtime.process import prepare_process
 from tval_ecu.version import version_info
 
 NS_PER_S = 1_000_000_000
@@ -123,7 +124,11 @@ def replay(
         Where ``config`` came from, for the summary (``ecu_config``).
     stop
         When set, the replay ends at the next cycle boundary (``interrupted``).
+
+    The process is prepared for the ECU first
+    (:func:`~tval_ecu.runtime.process.prepare_process`).
     """
+    prepare_process()
     feeder = InputFeeder(trace, db, config.period_ns)
     frames = trace.frames
     width = frames.payload.shape[1]

@@ -67,8 +67,9 @@ from sim_bench.surfaces import (
 from tval_ecu.cli_args import named_value
 from tval_ecu.core.prior import PRIOR_BOX, TYRE_PARAMETER_NAMES
 from tval_ecu.core.tyre import MagicFormula
-from tval_ecu.tomlfile import TOO_DEEP
-from tval_ecu.vehicle import VehicleConfigError, VehicleParams, load_vehicle
+from tval_ecu.core.vehicle import VehicleConfigError, VehicleParams
+from tval_ecu.tomlfile import TOO_DEEP, parse_number
+from tval_ecu.vehicle import load_vehicle, override_vehicle
 
 _TOP_KEYS: Final = (
     "name",
@@ -198,11 +199,8 @@ def _check_keys(table: Mapping[str, Any], allowed: tuple[str, ...], where: str, 
 
 
 def _number(value: object, field: str, src: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ScenarioError(f"{src}: {field} = {value!r} must be a number")
-    if not math.isfinite(float(value)):
-        raise ScenarioError(f"{src}: {field} = {value!r} must be finite")
-    return float(value)
+    """``value`` as a finite float (:func:`~tval_ecu.tomlfile.parse_number`) or ScenarioError."""
+    return parse_number(value, f"{src}: {field}", ScenarioError)
 
 
 def _table(data: Mapping[str, Any], key: str, src: str) -> Mapping[str, Any]:
@@ -351,7 +349,7 @@ def parse_scenario(data: Mapping[str, Any], source: str, base_dir: Path) -> Scen
 
     overrides = _table(data, "vehicle", src)
     try:
-        vehicle = load_vehicle().with_overrides(overrides, where="vehicle")
+        vehicle = override_vehicle(load_vehicle(), overrides, where="vehicle")
     except VehicleConfigError as exc:
         raise ScenarioError(f"{src}: {exc}") from None
 

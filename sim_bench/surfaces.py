@@ -18,6 +18,7 @@ from types import MappingProxyType
 from typing import Final
 
 from tval_ecu.core.messages import SURFACE_STATES
+from tval_ecu.core.prior import TYRE_PARAMETER_NAMES
 from tval_ecu.core.tyre import MagicFormula
 
 #: States of the rain/light sensor, in the order of its DBC value table.
@@ -38,7 +39,7 @@ def _load_builtin() -> Mapping[str, Surface]:
     data = tomllib.loads(text)
     out: dict[str, Surface] = {}
     for name, entry in data.items():
-        tyre = MagicFormula(*(float(entry[k]) for k in ("B", "C", "D", "E")))
+        tyre = MagicFormula(*(float(entry[k]) for k in TYRE_PARAMETER_NAMES))
         out[name] = Surface(name, tyre, str(entry["rain_sensor"]))
     return MappingProxyType(out)
 

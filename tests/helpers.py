@@ -10,6 +10,7 @@ import numpy as np
 from sim_bench.plant import PlantState, VehiclePlant
 from tval_ecu.can import frames
 from tval_ecu.can.dbc import SignalValue, load_database
+from tval_ecu.can.transmitter import Transmitter
 from tval_ecu.core.messages import DriverDemand, GnssSpeed, RainLight, WheelSpeeds
 from tval_ecu.core.tyre import ArrayLike, MagicFormula
 from tval_ecu.runtime.app import EcuApp
@@ -29,21 +30,21 @@ def wheel_omega(k: int) -> float:
     return 20.0 + 0.05 * ((7 * k) % 5 - 2)
 
 
-def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
+#: The messages :func:`send_inputs` sends.
+INPUT_MESSAGES = ("WHEEL_SPEEDS", "DRIVER_DEMAND", "GNSS_SPEED", "RAIN_LIGHT")
+
+
+def input_transmitters() -> dict[str, Transmitter]:
+    """Fresh transmitters (alive counters at 0) of :data:`INPUT_MESSAGES`, by name."""
+    return {name: Transmitter(DB[name]) for name in INPUT_MESSAGES}
+
+
+def send_inputs(bus: can.BusABC, k: int, transmitters: dict[str, Transmitter]) -> None:
     """Send the ECU's inputs of cycle ``k`` (wheels at 20 rad/s, GNSS 6.6 m/s, a 0.5 m/s^2
-    request, rain)."""
+    request, rain) with ``transmitters`` (:func:`input_transmitters`)."""
 
     def tx(name: str, signals: dict[str, SignalValue]) -> None:
-        data = DB[name].encode(signals, counters.get(name, 0))
-        counters[name] = (counters.get(name, 0) + 1) % 16
-        bus.send(
-            can.Message(
-                timestamp=k * P / 1e9,
-                arbitration_id=DB[name].spec.frame_id,
-                is_extended_id=False,
-                data=data,
-            )
-        )
+        bus.send(transmitters[name].frame(signals, k * P))
 
     omega = wheel_omega(k)
     tx("WHEEL_SPEEDS", frames.wheel_speeds_signals(WheelSpeeds((omega, omega, omega, omega))))
@@ -54,11 +55,11 @@ def send_inputs(bus: can.BusABC, k: int, counters: dict[str, int]) -> None:
 
 
 def run_cycles(
-    app: EcuApp, bench: can.BusABC, counters: dict[str, int], cycles: range
+    app: EcuApp, bench: can.BusABC, transmitters: dict[str, Transmitter], cycles: range
 ) -> list[can.Message]:
     """Feed and run ``app``'s cycles ``cycles`` (:func:`send_inputs`); what it sent."""
     for k in cycles:
-        send_inputs(bench, k, counters)
+        send_inputs(bench, k, transmitters)
         app.cycle(k * P)
     return received(bench)
 

@@ -21,19 +21,27 @@ from pathlib import Path
 
 from tval_ecu.can.bus import BusOpenError, add_bus_arguments
 from tval_ecu.can.dbc import DbcError, load_database
-from tval_ecu.can.trace import DEFAULT_MAX_GAP_S, TraceError, read_trace, skipped_text
-from tval_ecu.cli_args import ArgumentError, check_output_file, quiet_broken_pipe, stop_on_signals
+from tval_ecu.can.trace import TraceError, add_max_gap_argument, read_trace, skipped_text
+from tval_ecu.cli_args import (
+    ArgumentError,
+    add_policy_argument,
+    check_output_file,
+    quiet_broken_pipe,
+    stop_on_signals,
+)
 from tval_ecu.config import (
     EcuConfigError,
+    dbc_to_load,
     load_config,
     parse_policy,
     with_particles,
     with_policy,
     with_rate,
 )
-from tval_ecu.core.controller.tval import POLICY_NAMES
 from tval_ecu.core.prior import PRIOR_BOX
+from tval_ecu.core.vehicle import VehicleConfigError
 from tval_ecu.runtime.app import EcuSetupError, check_torque_limits
+from tval_ecu.runtime.process import prepare_process
 from tval_ecu.runtime.realtime import run_ecu_realtime
 from tval_ecu.runtime.timing import (
     DEFAULT_WARMUP,
@@ -43,7 +51,7 @@ from tval_ecu.runtime.timing import (
     run_timing,
     timing_report,
 )
-from tval_ecu.vehicle import VehicleConfigError, load_vehicle
+from tval_ecu.vehicle import load_vehicle
 from tval_ecu.version import version_text
 
 NS_PER_S = 1_000_000_000
@@ -76,13 +84,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="particles of the estimator (default: the config's, 10000); fewer is faster",
     )
-    parser.add_argument(
-        "--tval-policy",
-        choices=POLICY_NAMES,
-        default=None,
-        help="regulated (default: TVAL), always_on (torque vectoring without regulation) or "
-        "passive (driver only, estimator running)",
-    )
+    add_policy_argument(parser)
     sub = parser.add_subparsers(dest="command", required=False)
     params = sub.add_parser(
         "params", help="load and check a vehicle data file; print it with derived figures as JSON"
@@ -110,13 +112,7 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         help="CAN log whose ECU inputs drive the cycle (default: built-in eudc-mixed, 100 s)",
     )
-    timing.add_argument(
-        "--max-gap-s",
-        type=float,
-        default=DEFAULT_MAX_GAP_S,
-        help=f"longest time allowed between two frames of the trace (default: "
-        f"{DEFAULT_MAX_GAP_S:g} s; a longer gap is refused, not cycled through)",
-    )
+    add_max_gap_argument(timing)
     timing.add_argument(
         "--cycles", type=int, default=None, help="cycles measured (default: the whole trace)"
     )
@@ -153,11 +149,12 @@ def _timing(args: argparse.Namespace) -> int:
         config = with_rate(with_particles(load_config(args.config), particles), args.rate_hz)
         if args.tval_policy is not None:
             config = with_policy(config, parse_policy(args.tval_policy, "--tval-policy"))
-        db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
+        db = load_database(dbc_to_load(args.dbc, config))
         trace_path = args.trace if args.trace is not None else builtin_trace_path()
         trace = read_trace(trace_path, db, max_gap_s=args.max_gap_s)
         if trace.skipped_lines:
             print(f"tval-ecu: warning: {skipped_text(trace)}", file=sys.stderr)
+        prepare_process()
         results = [
             run_timing(db, config, trace, args.cycles, args.warmup, args.realtime)
             for _ in range(args.repeat)
@@ -248,12 +245,13 @@ def _main(argv: Sequence[str] | None) -> int:
         duration_ns = (
             None if args.duration is None else check_duration(args.duration, config.period_ns)
         )
-        db = load_database(args.dbc if args.dbc is not None else config.dbc_path)
+        db = load_database(dbc_to_load(args.dbc, config))
         check_torque_limits(db, config)  # before the bus is opened
     except (EcuConfigError, DbcError, ArgumentError, EcuSetupError) as exc:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
 
+    prepare_process()
     stop = threading.Event()
 
     def _running() -> None:

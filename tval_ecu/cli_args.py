@@ -1,14 +1,16 @@
 """What the command lines of ``tval-ecu`` and ``tval-bench`` check and handle alike.
 
-The output checks raise :class:`ArgumentError` with one line that names the option and the
-path; both CLIs print it as ``PROG: error: MESSAGE`` and exit 2. They run before any long
-work (a simulation, a replay, a timing run) starts, so that a path that cannot be written
-is refused at once instead of after the work. :func:`quiet_broken_pipe` ends a CLI
-whose reader went away (``tval-ecu params | head``) without a traceback.
+:func:`add_policy_argument` defines the ``--tval-policy`` option both have. The output
+checks raise :class:`ArgumentError` with one line that names the option and the path;
+both CLIs print it as ``PROG: error: MESSAGE`` and exit 2. They run before any long work
+(a simulation, a replay, a timing run) starts, so that a path that cannot be written is
+refused at once instead of after the work. :func:`quiet_broken_pipe` ends a CLI whose
+reader went away (``tval-ecu params | head``) without a traceback.
 """
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import os
 import signal
@@ -18,6 +20,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from types import FrameType
 
+from tval_ecu.core.controller.tval import POLICY_NAMES
+
 #: The exit code when stdout's reader went away: 128 + SIGPIPE (13), what a shell reports
 #: for a process that SIGPIPE ended (``yes | head``), so not 1 (``replay --check``'s
 #: "differs") or 2 (bad input).
@@ -26,6 +30,25 @@ EXIT_BROKEN_PIPE = 141
 
 class ArgumentError(ValueError):
     """A command-line value that cannot be used; the message names the option."""
+
+
+def add_policy_argument(parser: argparse.ArgumentParser, whose: str = "") -> None:
+    """Add the ``--tval-policy`` option (the ECU's controller policy, default: the config's).
+
+    Parameters
+    ----------
+    parser
+        The command's parser.
+    whose
+        Words the help text starts with, naming the ECU it configures.
+    """
+    parser.add_argument(
+        "--tval-policy",
+        choices=POLICY_NAMES,
+        default=None,
+        help=f"{whose}regulated (default: TVAL), always_on (torque vectoring without "
+        "regulation) or passive (driver only, estimator running)",
+    )
 
 
 def named_value(where: str, value: object) -> str:

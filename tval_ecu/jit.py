@@ -20,7 +20,7 @@ check, so every kernel is compiled with
 - the arctangent, sine and cosine below as polynomials instead of ``math.atan`` and
   ``math.sin`` (which numba calls once per element), and as few divisions as the
   equations allow (a vector division costs about as much as 16 multiply-adds);
-- on CPUs with AVX-512, 512-bit vectors (:func:`_prefer_wide_vectors`).
+- on CPUs with AVX-512, 512-bit vectors (:func:`_prefer_wide_vectors`, at import).
 
 The compiled code is cached on disk (numba's ``cache=True``, in ``__pycache__`` next
 to the source or under ``NUMBA_CACHE_DIR``), so only the first process after an
@@ -46,39 +46,49 @@ import os
 from collections.abc import Callable
 from typing import Any, NamedTuple, TypeVar, cast
 
+import llvmlite.binding as llvm
+import numba
+import numba.core.config
+import numba.core.registry
+import numpy as np
+
 
 def _prefer_wide_vectors() -> None:
     """Let LLVM use 512-bit vectors on CPUs that have them (module docstring).
 
     LLVM's tuning for Intel's AVX-512 server cores prefers 256-bit vectors (against the
     clock reduction that wide vectors can cause in light code); the kernels here are
-    long, dense floating-point loops, and the estimator's step ran 1.36 times faster
-    with 512-bit vectors on the ECU's machine. Applied through numba's own
-    ``NUMBA_CPU_NAME`` / ``NUMBA_CPU_FEATURES`` settings, so only when the user has set
-    neither, when ``TVAL_JIT_VECTOR_BITS`` is not 256, and only if numba has not been
-    imported yet (its settings are read once).
+    long, dense floating-point loops, faster with 512-bit vectors
+    (``docs/performance.md``). This sets numba's own CPU settings,
+    ``numba.core.config.CPU_NAME`` and ``CPU_FEATURES`` (what ``NUMBA_CPU_NAME`` and
+    ``NUMBA_CPU_FEATURES`` set), to the host's CPU and features with
+    ``-prefer-256-bit``; the process's environment is left as it is. Nothing is set when
+    either is set already (numba's environment variables rule), when
+    ``TVAL_JIT_VECTOR_BITS`` is 256, or when the CPU has no AVX-512.
+
+    This runs when this module is imported, before its first kernel is declared, and
+    cannot run later: numba builds its CPU target (LLVM's target machine, for the CPU
+    name and features that are also part of every cached kernel's key) when the first
+    numba function of the process is declared, not when it is compiled, and a setting
+    made after that changes neither the code nor the cache. A set-up call at a
+    program's start (:func:`tval_ecu.runtime.process.prepare_process`) would come too
+    late: the programs import the kernels first.
     """
+    config: Any = numba.core.config  # its settings are module globals made at run time
     if os.environ.get("TVAL_JIT_VECTOR_BITS") == "256":
         return
-    if "NUMBA_CPU_NAME" in os.environ or "NUMBA_CPU_FEATURES" in os.environ:
+    if config.CPU_NAME is not None or config.CPU_FEATURES is not None:
         return
-    import sys
-
-    if "numba" in sys.modules:
-        return
-    import llvmlite.binding as llvm
-
+    if "_toplevel_target_context" in vars(numba.core.registry.cpu_target):
+        return  # a numba function was declared before this module: too late (docstring)
     features = llvm.get_host_cpu_features()
     if not features.get("avx512f", False):
         return
-    os.environ["NUMBA_CPU_NAME"] = llvm.get_host_cpu_name()
-    os.environ["NUMBA_CPU_FEATURES"] = features.flatten() + ",-prefer-256-bit"
+    config.CPU_NAME = llvm.get_host_cpu_name()
+    config.CPU_FEATURES = features.flatten() + ",-prefer-256-bit"
 
 
 _prefer_wide_vectors()
-
-import numba  # noqa: E402  (after its settings)
-import numpy as np  # noqa: E402
 
 F = TypeVar("F", bound=Callable[..., Any])
 

@@ -1,7 +1,13 @@
-"""Reading the TOML data files (vehicle, ECU configuration) with one kind of error."""
+"""Reading the TOML data files (vehicle, tuning, ECU configuration, scenarios).
+
+:func:`read_toml` turns every kind of bad file into one error of the caller's type;
+:func:`parse_number` checks a number read from such a file (or a record) the same way
+for every caller.
+"""
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -45,3 +51,29 @@ def read_toml(path: Path, error: type[ValueError], what: str) -> dict[str, Any]:
         raise error(f"{where} is not UTF-8 text: {exc}") from exc
     except RecursionError as exc:
         raise error(f"{where} is not valid TOML: {TOO_DEEP}") from exc
+
+
+def parse_number(value: object, where: str, error: type[ValueError]) -> float:
+    """A finite number read from a file, as a float; anything else raises ``error``.
+
+    Parameters
+    ----------
+    value
+        The value as parsed (an int or a float; a bool, a string or a table is refused).
+    where
+        The entry, for the message (``"FILE: [cycle].start_s"``).
+    error
+        The exception raised, with the message ``"WHERE = VALUE must be a number"`` or
+        ``"WHERE = VALUE must be finite"`` (inf, nan).
+
+    Returns
+    -------
+    float
+        ``value`` as a float.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise error(f"{where} = {value!r} must be a number")
+    number = float(value)
+    if not math.isfinite(number):
+        raise error(f"{where} = {value!r} must be finite")
+    return number

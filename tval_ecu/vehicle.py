@@ -1,134 +1,21 @@
-"""Vehicle parameters: the one data file both the bench and the ECU read.
+"""The vehicle data file: the one file both the bench and the ECU read the car from.
 
-The file is TOML with the tables ``mass``, ``geometry``, ``wheel``, ``suspension``,
-``aero`` and ``motor`` (see ``tval_ecu/data/vehicle_sedan.toml``). Every entry is
-required, every value must be a finite number, and unknown tables or keys are refused,
-so a typo cannot silently leave a default in place.
+It is read here, at the edge; what it gives, :class:`~tval_ecu.core.vehicle.VehicleParams`,
+lives in the core. The file is TOML with the tables ``mass``, ``geometry``, ``wheel``,
+``suspension``, ``aero`` and ``motor`` (see ``tval_ecu/data/vehicle_sedan.toml``). Every
+entry is required, every value must be a finite number, and unknown tables or keys are
+refused, so a typo cannot silently leave a default in place.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import math
 from collections.abc import Mapping
-from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from tval_ecu.tomlfile import read_toml
-
-#: Gravitational acceleration (m/s^2).
-GRAVITY_M_S2 = 9.81
-
-
-class VehicleConfigError(ValueError):
-    """A vehicle data file or override that cannot be used, with the offending field."""
-
-
-@dataclass(frozen=True, slots=True)
-class VehicleParams:
-    """Physical parameters of the car (SI units, per wheel or per corner where stated)."""
-
-    label: str
-    mass_kg: float
-    pitch_inertia_kg_m2: float
-    wheelbase_m: float
-    cog_to_front_axle_m: float
-    cog_height_m: float
-    radius_m: float
-    inertia_kg_m2: float
-    rolling_resistance_coeff: float
-    spring_front_n_m: float
-    spring_rear_n_m: float
-    damper_front_n_s_m: float
-    damper_rear_n_s_m: float
-    anti_dive_front_frac: float
-    anti_squat_rear_frac: float
-    air_density_kg_m3: float
-    drag_area_m2: float
-    max_drive_torque_nm: float
-    max_brake_torque_nm: float
-    max_torque_rate_nm_s: float
-    regen_efficiency: float
-
-    @property
-    def cog_to_rear_axle_m(self) -> float:
-        """Distance b from the CoG to the rear axle (m), b = l - a."""
-        return self.wheelbase_m - self.cog_to_front_axle_m
-
-    @property
-    def static_axle_loads_n(self) -> tuple[float, float]:
-        """Static normal loads (front, rear) per axle (N): m g b / l and m g a / l."""
-        w = self.mass_kg * GRAVITY_M_S2
-        return (
-            w * self.cog_to_rear_axle_m / self.wheelbase_m,
-            w * self.cog_to_front_axle_m / self.wheelbase_m,
-        )
-
-    def with_overrides(
-        self, overrides: Mapping[str, Any], where: str = "[vehicle]"
-    ) -> VehicleParams:
-        """Return a copy with some fields replaced, checked like the data file."""
-        known = {f.name for f in dataclasses.fields(self)} - {"label"}
-        values: dict[str, Any] = {}
-        for key, value in overrides.items():
-            if key not in known:
-                raise VehicleConfigError(
-                    f"{where}: unknown key {key!r}; allowed keys: {', '.join(sorted(known))}"
-                )
-            values[key] = _number(value, f"{where}.{key}")
-        new = dataclasses.replace(self, **values)
-        new.validate(where)
-        return new
-
-    def validate(self, where: str = "vehicle") -> None:
-        """Check ranges that the physics needs; raise :class:`VehicleConfigError`."""
-        positive = (
-            "mass_kg",
-            "pitch_inertia_kg_m2",
-            "wheelbase_m",
-            "cog_height_m",
-            "radius_m",
-            "inertia_kg_m2",
-            "spring_front_n_m",
-            "spring_rear_n_m",
-            "max_drive_torque_nm",
-            "max_brake_torque_nm",
-            "max_torque_rate_nm_s",
-        )
-        non_negative = (
-            "rolling_resistance_coeff",
-            "damper_front_n_s_m",
-            "damper_rear_n_s_m",
-            "anti_dive_front_frac",
-            "anti_squat_rear_frac",
-            "air_density_kg_m3",
-            "drag_area_m2",
-        )
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name != "label" and not (isinstance(value, int | float) and math.isfinite(value)):
-                raise VehicleConfigError(f"{where}.{f.name} = {value!r} must be a finite number")
-        for name in positive:
-            if not getattr(self, name) > 0.0:
-                raise VehicleConfigError(f"{where}.{name} = {getattr(self, name)} must be > 0")
-        for name in non_negative:
-            if not getattr(self, name) >= 0.0:
-                raise VehicleConfigError(f"{where}.{name} = {getattr(self, name)} must be >= 0")
-        if not 0.0 < self.cog_to_front_axle_m < self.wheelbase_m:
-            raise VehicleConfigError(
-                f"{where}.cog_to_front_axle_m = {self.cog_to_front_axle_m} must lie inside "
-                f"(0, wheelbase_m = {self.wheelbase_m})"
-            )
-        for name in ("anti_dive_front_frac", "anti_squat_rear_frac"):
-            if getattr(self, name) > 1.0:
-                raise VehicleConfigError(f"{where}.{name} = {getattr(self, name)} must be <= 1")
-        if not 0.0 <= self.regen_efficiency <= 1.0:
-            raise VehicleConfigError(
-                f"{where}.regen_efficiency = {self.regen_efficiency} must lie in [0, 1]"
-            )
-
+from tval_ecu.core.vehicle import NUMBER_FIELDS, VehicleConfigError, VehicleParams
+from tval_ecu.tomlfile import parse_number, read_toml
 
 _TABLES: dict[str, tuple[str, ...]] = {
     "mass": ("mass_kg", "pitch_inertia_kg_m2"),
@@ -150,15 +37,6 @@ _TABLES: dict[str, tuple[str, ...]] = {
         "regen_efficiency",
     ),
 }
-
-
-def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise VehicleConfigError(f"{where} = {value!r} must be a number")
-    number = float(value)
-    if not math.isfinite(number):
-        raise VehicleConfigError(f"{where} = {value!r} must be finite")
-    return number
 
 
 def parse_vehicle(data: Mapping[str, Any], where: str = "vehicle") -> VehicleParams:
@@ -185,10 +63,47 @@ def parse_vehicle(data: Mapping[str, Any], where: str = "vehicle") -> VehiclePar
         for key in keys:
             if key not in section:
                 raise VehicleConfigError(f"{where}: [{table}].{key} is missing")
-            values[key] = _number(section[key], f"{where}: [{table}].{key}")
+            values[key] = parse_number(
+                section[key], f"{where}: [{table}].{key}", VehicleConfigError
+            )
     params = VehicleParams(label=label, **values)
     params.validate(where)
     return params
+
+
+def override_vehicle(
+    vehicle: VehicleParams, overrides: Mapping[str, Any], where: str = "[vehicle]"
+) -> VehicleParams:
+    """``vehicle`` with the entries of a file's ``[vehicle]`` table replaced.
+
+    Parameters
+    ----------
+    vehicle
+        The car the overrides apply to.
+    overrides
+        The table as parsed: field name -> number (SI units, as the field's name says).
+    where
+        The table, for the messages (``"vehicle"``).
+
+    Returns
+    -------
+    VehicleParams
+        The new car, checked like the data file.
+
+    Raises
+    ------
+    VehicleConfigError
+        The first bad entry in the table's order: an unknown key (allowed ones listed),
+        a value that is not a finite number, or a car that :meth:`VehicleParams.validate`
+        refuses.
+    """
+    numbers: dict[str, Any] = {}
+    for key, value in overrides.items():
+        if key not in NUMBER_FIELDS:
+            numbers[key] = value  # refused by with_overrides, after the keys before it
+            break
+        numbers[key] = parse_number(value, f"{where}.{key}", VehicleConfigError)
+    return vehicle.with_overrides(numbers, where)
 
 
 def default_vehicle_path() -> Path:

@@ -7,7 +7,8 @@ from sim_bench.scenario import load_scenario
 from sim_bench.surfaces import BUILTIN_SURFACES
 from tests.helpers import brake_holding_slip
 from tval_ecu.core.tyre import mu_and_slope, peak, slip_ratio
-from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
+from tval_ecu.core.vehicle import GRAVITY_M_S2
+from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 DRY = BUILTIN_SURFACES["dry"].tyre

@@ -63,7 +63,12 @@ def _imports(path: Path) -> set[str]:
     return names
 
 
-def test_the_plant_imports_nothing_from_the_ecu_core():
+#: What the plant may take from the ECU's core: the vehicle's data (the dataclass of the
+#: vehicle file both read, and g), none of the ECU's models.
+PLANT_MAY_IMPORT = {"tval_ecu.core.vehicle"}
+
+
+def test_the_plant_imports_nothing_from_the_ecu_core_but_the_vehicle_data():
     # The plant and everything of sim_bench it imports, followed to the end.
     todo, seen = ["sim_bench.plant", "sim_bench.sensors"], set()
     while todo:
@@ -72,7 +77,16 @@ def test_the_plant_imports_nothing_from_the_ecu_core():
             continue
         seen.add(mod)
         imported = _imports(REPO / (mod.replace(".", "/") + ".py"))
-        assert not {m for m in imported if m.startswith("tval_ecu.core")}, (mod, imported)
+        core = {m for m in imported if m.startswith("tval_ecu.core")} - PLANT_MAY_IMPORT
+        assert not core, (mod, imported)
+        if "tval_ecu.core.vehicle" in imported:  # data only: no model in it
+            assert _imports(REPO / "tval_ecu/core/vehicle.py") <= {
+                "__future__",
+                "dataclasses",
+                "math",
+                "typing",
+                "collections.abc",
+            }
         todo.extend(m for m in imported if m.startswith("sim_bench."))
     assert {"sim_bench.tyre", "sim_bench.drivetrain", "sim_bench.plant_config"} <= seen
 

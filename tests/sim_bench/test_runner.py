@@ -12,7 +12,8 @@ from sim_bench.figures import BENCH_FIGURES
 from sim_bench.runner import run_offline
 from sim_bench.scenario import load_scenario
 from tval_ecu.core.allocation import driver_wheel_torques
-from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
+from tval_ecu.core.vehicle import GRAVITY_M_S2
+from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 TRUE_STATE_KEYS = ("speed_m_s", "omega_rad_s", "fz_n", "fx_n", "torque_nm", "power_w")

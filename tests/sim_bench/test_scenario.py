@@ -86,6 +86,25 @@ def test_rain_sensor_delay(tmp_path):
 def test_vehicle_override(tmp_path):
     s = load_scenario(write(tmp_path, GOOD + "\n[vehicle]\nmass_kg = 1800.0\n"))
     assert s.vehicle.mass_kg == 1800.0
+    s = load_scenario(write(tmp_path, GOOD + "\n[vehicle]\nmass_kg = 1800\n"))
+    assert s.vehicle.mass_kg == 1800.0 and isinstance(s.vehicle.mass_kg, float)
+
+
+@pytest.mark.parametrize(
+    ("table", "message"),
+    [
+        ('mass_kg = "x"', r"s.toml: vehicle.mass_kg = 'x' must be a number"),
+        ("mass_kg = inf", r"s.toml: vehicle.mass_kg = inf must be finite"),
+        ("mass_kg = true", r"s.toml: vehicle.mass_kg = True must be a number"),
+        # The first bad entry in the table's order is the one named.
+        ('mass = "x"\nmass_kg = "y"', r"s.toml: vehicle: unknown key 'mass'; allowed keys: "),
+        ('mass_kg = "y"\nmass = "x"', r"s.toml: vehicle.mass_kg = 'y' must be a number"),
+        ('label = "x"', r"unknown key 'label'; allowed keys: air_density_kg_m3, "),
+    ],
+)
+def test_bad_vehicle_overrides_name_the_key(tmp_path, table, message):
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario(write(tmp_path, GOOD + "\n[vehicle]\n" + table + "\n"))
 
 
 @pytest.mark.parametrize(

@@ -1,21 +1,34 @@
 """The ECU configuration file: defaults, keys, errors that name them, the side-file record."""
 
+import dataclasses
 import json
+import re
+import tomllib
+from pathlib import Path
 
 import pytest
 
+from tval_ecu.can.dbc import DEFAULT_DBC_PATH
 from tval_ecu.config import (
     MAX_PARTICLES,
+    SETTINGS,
+    EcuConfig,
     EcuConfigError,
     config_from_dict,
     config_to_dict,
+    dbc_to_load,
     default_config,
     load_config,
+    render_docs,
     with_particles,
     with_policy,
 )
-from tval_ecu.core.controller.tuning import TvalTuning, default_tuning_path
+from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.controller.tval import TvalPolicy
+from tval_ecu.core.step import EcuParams
+from tval_ecu.tuning_file import default_tuning_path
+
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "configuration.md"
 
 
 def write(tmp_path, text, name="ecu.toml"):
@@ -57,11 +70,59 @@ def test_defaults_and_a_full_file(tmp_path):
         ("extra = 1\n", "unknown entry 'extra'"),
         ("[cycle]\nspin_us = 10000\n", r"\[cycle\].spin_us = 10000 must be below the period"),
         ("[cycle]\nspin_us = -1\n", r"\[cycle\].spin_us = -1 must be >= 0"),
+        ("[cycle]\nmax_rx_frames = 0\n", r"\[cycle\].max_rx_frames = 0 must be >= 1"),
+        ("[cycle]\nperiod_ms = 1.5\n", r"\[cycle\].period_ms = 1.5 must be an integer"),
+        ("cycle = 1\n", r"ecu.toml: cycle must be a table"),
+        ("vehicle = 1\n", r"ecu.toml: vehicle must be a path string"),
+        ("[tval]\nmode = 1\n", r"allowed: \('policy',\)$"),
+        ("[fallback]\nramp_nm_s = 0\n", r"\[fallback\].ramp_nm_s = 0 must be finite and > 0"),
+        ("[estimator]\ngate_sigma = true\n", r"\[estimator\].gate_sigma = True must be a number"),
+        ("[estimator]\nparticles = -1\n", r"\[estimator\].particles = -1 must be >= 0"),
+        ("[monitor]\nresync_frames = 1\n", r"ecu.toml: monitor resync_frames = 1 must be >= 2"),
     ],
 )
 def test_bad_values_name_their_key(tmp_path, text, message):
-    with pytest.raises(EcuConfigError, match=message):
-        load_config(write(tmp_path, text))
+    path = write(tmp_path, text)
+    with pytest.raises(EcuConfigError, match=message) as caught:
+        load_config(path)
+    assert str(caught.value).count(str(path)) == 1  # the file, named once
+
+
+def test_every_setting_goes_to_a_field_whose_default_it_documents(tmp_path):
+    """A file that sets every value to its documented default is the default configuration."""
+    holders = {"step": EcuParams, "config": EcuConfig}
+    for s in SETTINGS:
+        if s.kind in ("int", "number", "positive") and s.holder in holders:
+            fields = {f.name: f.default for f in dataclasses.fields(holders[s.holder])}
+            assert isinstance(s.default, int | float)
+            assert s.default * s.scale == fields[s.field_name], s.name
+    example = re.search(r"```toml\n(.*?)```", render_docs(), re.DOTALL)
+    assert example is not None
+    path = write(tmp_path, example.group(1))
+    assert len(tomllib.loads(example.group(1))) == len({s.section for s in SETTINGS} - {""})
+    assert config_to_dict(load_config(path)) == config_to_dict(default_config())
+    assert load_config(path).spin_ns == default_config().spin_ns
+
+
+def test_docs_are_the_rendered_schema():
+    """docs/configuration.md is generated; after changing SETTINGS regenerate it with
+    ``.venv/bin/python -m tval_ecu.config > docs/configuration.md``."""
+    assert DOCS.read_text() == render_docs(), (
+        "docs/configuration.md is out of date: run "
+        "`.venv/bin/python -m tval_ecu.config > docs/configuration.md`"
+    )
+
+
+def test_the_dbc_is_the_options_then_the_files_then_the_environments(tmp_path, monkeypatch):
+    monkeypatch.delenv("TVAL_DBC", raising=False)
+    config = load_config(write(tmp_path, 'dbc = "my.dbc"\n'))
+    assert config.dbc_path == tmp_path / "my.dbc"
+    assert dbc_to_load(tmp_path / "flag.dbc", config) == tmp_path / "flag.dbc"
+    assert dbc_to_load(None, config) == tmp_path / "my.dbc"
+    assert dbc_to_load(None, default_config()) == DEFAULT_DBC_PATH
+    monkeypatch.setenv("TVAL_DBC", str(tmp_path / "env.dbc"))
+    assert dbc_to_load(None, default_config()) == tmp_path / "env.dbc"
+    assert dbc_to_load(None, config) == tmp_path / "my.dbc"
 
 
 def test_a_bad_tuning_value_names_the_tuning_key(tmp_path):
@@ -74,6 +135,21 @@ def test_side_file_record_round_trips_tuning_and_policy():
     config = with_policy(default_config(), TvalPolicy.ALWAYS_ON)
     back = config_from_dict(config_to_dict(config), "record")
     assert back.step == config.step and back.spin_ns == config.spin_ns
+    # Every field that decides the outputs is in the record (derived ones are rebuilt).
+    recorded = set(config_to_dict(config))
+    assert {f.name for f in dataclasses.fields(EcuParams) if f.init} <= recorded
+    assert {f.name for f in dataclasses.fields(EcuConfig)} - recorded == {
+        "step",
+        "dbc_path",
+        "source",
+    }
+    # A record from before the spin existed did not spin.
+    record = config_to_dict(config)
+    del record["spin_ns"]
+    assert config_from_dict(record, "record").spin_ns == 0
+    record["period_ns"] = "ten"
+    with pytest.raises(EcuConfigError, match=r"record: not an ECU configuration record: Value"):
+        config_from_dict(record, "record")
     record = config_to_dict(config)
     del record["tuning"]
     with pytest.raises(EcuConfigError, match="not an ECU configuration record"):

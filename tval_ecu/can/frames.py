@@ -184,28 +184,65 @@ def status_from(signals: Signals) -> TvalStatus:
     )
 
 
+#: (signal, field) of the optional values of ``TVAL_ESTIMATE``, after ``ESTIMATE_VALID``.
+_ESTIMATE_VALUES = (
+    ("MU_FRONT", "mu_front"),
+    ("MU_REAR", "mu_rear"),
+    ("PEAK_MU", "peak_mu"),
+    ("PEAK_MU_STD", "peak_mu_std"),
+    ("FMAX_REAR_STD", "fmax_rear_std_n"),
+)
+#: (signal, field) of the optional values of ``TVAL_SAFETY`` but V_CRIT.
+_SAFETY_VALUES = (("K_US", "k_us"), ("STOP_DIST_MIN", "stop_dist_min_m"))
+#: (signal, field) of the optional values of ``TVAL_LEARNING``, after ``LEARNING_VALID``.
+_LEARNING_VALUES = (
+    ("FMAX_REAR", "fmax_rear_n"),
+    ("FMAX_REAR_STD_FINE", "fmax_rear_std_n"),
+    ("ENERGY_RATIO", "energy_ratio"),
+    ("DCEE_INCREMENT", "dcee_increment_nm"),
+)
+
+
+def _valid_and_values(
+    msg: TvalEstimate | TvalSafety | TvalLearning,
+    valid: str,
+    values: tuple[tuple[str, str], ...],
+) -> dict[str, SignalValue]:
+    """Signals of a message with a validity flag and optional values (None goes out as SNA).
+
+    Parameters
+    ----------
+    msg
+        The message; its field ``valid`` goes to the signal ``valid``.
+    valid
+        Name of the validity flag's signal.
+    values
+        (signal, field) of each optional value.
+    """
+    out: dict[str, SignalValue] = {valid: int(msg.valid)}
+    for sig, field in values:
+        out[sig] = getattr(msg, field)
+    return out
+
+
+def _valid_and_values_from(
+    signals: Signals, valid: str, values: tuple[tuple[str, str], ...]
+) -> dict[str, Any]:
+    """The fields :func:`_valid_and_values` encoded (``valid`` and each value, SNA as None)."""
+    fields: dict[str, Any] = {"valid": _flag(signals, valid)}
+    for sig, field in values:
+        fields[field] = _opt(signals, sig)
+    return fields
+
+
 def estimate_signals(msg: TvalEstimate) -> dict[str, SignalValue]:
     """Signals of ``TVAL_ESTIMATE`` (None values go out as SNA)."""
-    return {
-        "ESTIMATE_VALID": int(msg.valid),
-        "MU_FRONT": msg.mu_front,
-        "MU_REAR": msg.mu_rear,
-        "PEAK_MU": msg.peak_mu,
-        "PEAK_MU_STD": msg.peak_mu_std,
-        "FMAX_REAR_STD": msg.fmax_rear_std_n,
-    }
+    return _valid_and_values(msg, "ESTIMATE_VALID", _ESTIMATE_VALUES)
 
 
 def estimate_from(signals: Signals) -> TvalEstimate:
     """``TVAL_ESTIMATE`` to :class:`TvalEstimate`."""
-    return TvalEstimate(
-        valid=_flag(signals, "ESTIMATE_VALID"),
-        mu_front=_opt(signals, "MU_FRONT"),
-        mu_rear=_opt(signals, "MU_REAR"),
-        peak_mu=_opt(signals, "PEAK_MU"),
-        peak_mu_std=_opt(signals, "PEAK_MU_STD"),
-        fmax_rear_std_n=_opt(signals, "FMAX_REAR_STD"),
-    )
+    return TvalEstimate(**_valid_and_values_from(signals, "ESTIMATE_VALID", _ESTIMATE_VALUES))
 
 
 def safety_signals(msg: TvalSafety) -> dict[str, SignalValue]:
@@ -213,24 +250,15 @@ def safety_signals(msg: TvalSafety) -> dict[str, SignalValue]:
     v_crit: SignalValue = msg.v_crit_m_s
     if v_crit is not None and v_crit == float("inf"):
         v_crit = V_CRIT_UNLIMITED
-    return {
-        "SAFETY_VALID": int(msg.valid),
-        "V_CRIT": v_crit,
-        "K_US": msg.k_us,
-        "STOP_DIST_MIN": msg.stop_dist_min_m,
-    }
+    return {**_valid_and_values(msg, "SAFETY_VALID", _SAFETY_VALUES), "V_CRIT": v_crit}
 
 
 def safety_from(signals: Signals) -> TvalSafety:
     """``TVAL_SAFETY`` to :class:`TvalSafety` (UNLIMITED decodes to infinity)."""
     raw = signals["V_CRIT"]
     v_crit = float("inf") if raw == V_CRIT_UNLIMITED else _opt(signals, "V_CRIT")
-    return TvalSafety(
-        valid=_flag(signals, "SAFETY_VALID"),
-        v_crit_m_s=v_crit,
-        k_us=_opt(signals, "K_US"),
-        stop_dist_min_m=_opt(signals, "STOP_DIST_MIN"),
-    )
+    fields = _valid_and_values_from(signals, "SAFETY_VALID", _SAFETY_VALUES)
+    return TvalSafety(v_crit_m_s=v_crit, **fields)
 
 
 def diag_signals(msg: TvalDiag) -> dict[str, SignalValue]:
@@ -274,24 +302,12 @@ def diag_est_from(signals: Signals) -> TvalDiagEst:
 
 def learning_signals(msg: TvalLearning) -> dict[str, SignalValue]:
     """Signals of ``TVAL_LEARNING`` (None values go out as SNA)."""
-    return {
-        "LEARNING_VALID": int(msg.valid),
-        "FMAX_REAR": msg.fmax_rear_n,
-        "FMAX_REAR_STD_FINE": msg.fmax_rear_std_n,
-        "ENERGY_RATIO": msg.energy_ratio,
-        "DCEE_INCREMENT": msg.dcee_increment_nm,
-    }
+    return _valid_and_values(msg, "LEARNING_VALID", _LEARNING_VALUES)
 
 
 def learning_from(signals: Signals) -> TvalLearning:
     """``TVAL_LEARNING`` to :class:`TvalLearning`."""
-    return TvalLearning(
-        valid=_flag(signals, "LEARNING_VALID"),
-        fmax_rear_n=_opt(signals, "FMAX_REAR"),
-        fmax_rear_std_n=_opt(signals, "FMAX_REAR_STD_FINE"),
-        energy_ratio=_opt(signals, "ENERGY_RATIO"),
-        dcee_increment_nm=_opt(signals, "DCEE_INCREMENT"),
-    )
+    return TvalLearning(**_valid_and_values_from(signals, "LEARNING_VALID", _LEARNING_VALUES))
 
 
 #: Decoders of the messages the ECU receives, by DBC message name.

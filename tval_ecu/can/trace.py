@@ -52,6 +52,7 @@ object and one inflated chunk at a time (a few tens of MiB).
 
 from __future__ import annotations
 
+import argparse
 import gzip
 import importlib.util
 import math
@@ -131,6 +132,17 @@ _BLF_CHUNK_BYTES = 1024 * 1024
 
 class TraceError(ValueError):
     """A trace that cannot be used; the message says which file, where and why."""
+
+
+def add_max_gap_argument(parser: argparse.ArgumentParser) -> None:
+    """Add the ``--max-gap-s`` option of every command that reads a trace."""
+    parser.add_argument(
+        "--max-gap-s",
+        type=float,
+        default=DEFAULT_MAX_GAP_S,
+        help=f"longest time allowed between two frames of the trace (default: "
+        f"{DEFAULT_MAX_GAP_S:g} s; a longer gap is refused, not cycled through)",
+    )
 
 
 def timestamp_ns(timestamp_s: float, resolution_ns: int = 1) -> int:

@@ -15,7 +15,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 

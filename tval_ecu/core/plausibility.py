@@ -51,7 +51,7 @@ import math
 from dataclasses import dataclass
 
 from tval_ecu.core.messages import Received, RxStatus, WheelSpeeds
-from tval_ecu.vehicle import VehicleParams
+from tval_ecu.core.vehicle import VehicleParams
 
 NS_PER_S = 1_000_000_000
 

@@ -6,13 +6,11 @@ With :math:`\varphi = (1 - E) B \kappa + E \arctan(B \kappa)`, the Magic Formula
 :math:`\mu = D \sin(C \arctan\varphi)` turns back for E > 1: :math:`\varphi` falls
 once :math:`(E - 1)(1 + B^2\kappa^2) > E`, and the force changes sign at a large enough
 slip, which no tyre does. Those curves have a long flat top, so a tyre worked at its
-peak without being driven well past it gives their forces with a much higher D: on a
-wet learning cycle of eudc-mixed (seed 5 at 270 s) the noise-free one-step fit was as
-good for every D from 0.72 to 1.0 (within 0.3 nats; truth 0.70) with E up to 2, and
-11 nats worse for D = 0.90, 40 for D = 1.0, with E <= 1 (``docs/controller.md``,
-"The prior's E"). The bench checks its road surfaces against the Magic Formula part of
-this box, because a truth outside it cannot be found by a filter whose particles never
-leave it.
+peak without being driven well past it gives their forces with a much higher D: with E
+up to 2 a wet learning cycle's data fit D from the truth up to 1.0 about equally well,
+with E <= 1 they do not (``docs/controller.md``, "The prior's E"). The bench checks its
+road surfaces against the Magic Formula part of this box, because a truth outside it
+cannot be found by a filter whose particles never leave it.
 """
 
 from __future__ import annotations

@@ -70,16 +70,26 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from tval_ecu.core.allocation import driver_wheel_torques
-from tval_ecu.core.controller.dcee import dcee_action
+from tval_ecu.core.controller.dcee import DceeInput, dcee_action
 from tval_ecu.core.controller.tuning import TvalTuning
 from tval_ecu.core.controller.tval import (
+    Demand,
+    RearFeedback,
     TvalDecision,
+    TvalInput,
     TvalPolicy,
+    TvalSetup,
     TvalState,
     capped_force_n,
     tval_step,
 )
-from tval_ecu.core.estimator.filter import Estimate, EstimatorParams, Measurements, ParticleFilter
+from tval_ecu.core.estimator.filter import (
+    Estimate,
+    EstimatorParams,
+    FilterState,
+    Measurements,
+    ParticleFilter,
+)
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.messages import (
     EcuInputs,
@@ -96,7 +106,7 @@ from tval_ecu.core.messages import (
 )
 from tval_ecu.core.plausibility import FrozenCheck, WheelCheck, frozen_check, wheel_check
 from tval_ecu.core.tyre import mu_and_slope_particles, slip_ratio
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 NS_PER_S = 1_000_000_000
 
@@ -117,7 +127,13 @@ STOP_CONFIDENCE_Z = 1.645
 #: grip known"; the distance then saturates at the signal's maximum).
 STOP_MIN_FRICTION = 0.05
 
-#: Limits of the published figures (the DBC ranges of their signals).
+#: Limits of the published figures: the DBC ranges of their signals, which
+#: :data:`PUBLISHED_SIGNAL_RANGES` names (``tests/tval_ecu/can/test_dbc.py`` checks them
+#: against the DBC).
+MU_MAX = 2.0
+PEAK_MU_MAX = 2.0
+PEAK_MU_STD_MAX = 0.5
+FMAX_REAR_STD_MAX_N = 5000.0
 STOP_DIST_MAX_M = 800.0
 K_US_LIMIT = 3.0
 V_CRIT_MAX_M_S = 150.0
@@ -125,6 +141,21 @@ FMAX_REAR_MAX_N = 8000.0
 FMAX_STD_FINE_MAX_N = 655.0
 ENERGY_RATIO_MAX = 40.0
 DCEE_INCREMENT_MAX_NM = 100.0
+#: (message, signal) -> (minimum, maximum) the step clips that published figure to.
+PUBLISHED_SIGNAL_RANGES = {
+    ("TVAL_ESTIMATE", "MU_FRONT"): (-MU_MAX, MU_MAX),
+    ("TVAL_ESTIMATE", "MU_REAR"): (-MU_MAX, MU_MAX),
+    ("TVAL_ESTIMATE", "PEAK_MU"): (0.0, PEAK_MU_MAX),
+    ("TVAL_ESTIMATE", "PEAK_MU_STD"): (0.0, PEAK_MU_STD_MAX),
+    ("TVAL_ESTIMATE", "FMAX_REAR_STD"): (0.0, FMAX_REAR_STD_MAX_N),
+    ("TVAL_SAFETY", "V_CRIT"): (0.0, V_CRIT_MAX_M_S),
+    ("TVAL_SAFETY", "K_US"): (-K_US_LIMIT, K_US_LIMIT),
+    ("TVAL_SAFETY", "STOP_DIST_MIN"): (0.0, STOP_DIST_MAX_M),
+    ("TVAL_LEARNING", "FMAX_REAR"): (0.0, FMAX_REAR_MAX_N),
+    ("TVAL_LEARNING", "FMAX_REAR_STD_FINE"): (0.0, FMAX_STD_FINE_MAX_N),
+    ("TVAL_LEARNING", "ENERGY_RATIO"): (0.0, ENERGY_RATIO_MAX),
+    ("TVAL_LEARNING", "DCEE_INCREMENT"): (-DCEE_INCREMENT_MAX_NM, DCEE_INCREMENT_MAX_NM),
+}
 
 #: Modes in which TVAL may act (the others are start-up and the fallbacks).
 NORMAL_MODES = frozenset(
@@ -152,6 +183,9 @@ class EcuParams:
     policy: TvalPolicy = TvalPolicy.REGULATED
     overrun_degrade_cycles: int = 3
     overrun_recover_cycles: int = 100
+    particle_filter: ParticleFilter = field(init=False, repr=False, compare=False)
+    """The estimator's computation for this vehicle and these settings (derived; it
+    holds no state between steps, :class:`~tval_ecu.core.estimator.filter.ParticleFilter`)."""
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -163,18 +197,25 @@ class EcuParams:
             raise ValueError(f"fallback_hold_ns = {self.fallback_hold_ns} must be >= 0")
         if not (math.isfinite(self.fallback_ramp_nm_s) and self.fallback_ramp_nm_s > 0.0):
             raise ValueError(f"fallback_ramp_nm_s = {self.fallback_ramp_nm_s} must be > 0")
+        model = LongitudinalModel(self.vehicle)
+        object.__setattr__(self, "particle_filter", ParticleFilter(model, self.estimator))
 
 
 @dataclass(frozen=True, slots=True)
 class EcuState:
-    """Discrete state of the arbiter between steps."""
+    """The ECU's state between steps, as a value (the step returns a new one).
 
+    Build it with :meth:`initial` (the estimator's seeded state, not yet initialised) or,
+    on purpose, :meth:`without_estimator` (the arbiter alone, driver only).
+    """
+
+    estimator: FilterState | None
+    """The particle filter's state (None: no estimator runs, :meth:`without_estimator`)."""
     mode: Mode = Mode.INIT
     torque_nm: Torques = ZERO_TORQUES
     hold_until_ns: int = 0
     fault_active: bool = False
     driver_lost: bool = False
-    filter: ParticleFilter | None = None
     reinit_flag_until_ns: int = -1
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
@@ -197,15 +238,18 @@ class EcuState:
 
     @classmethod
     def initial(cls, params: EcuParams) -> EcuState:
-        """Start-up state with the estimator allocated (its generator seeded from params).
+        """Start-up state: the estimator's generator seeded from ``params``, no cloud yet.
 
-        The particle arrays are updated in place by each step (no copy of 7 x N values per
-        cycle); the state owns them.
+        The filter draws its cloud in the first cycle with valid wheel speeds and GNSS.
         """
-        model = LongitudinalModel(params.vehicle)
         # SFC64: the fastest of numpy's bit generators for the ~3 N normals per step.
         rng = np.random.Generator(np.random.SFC64(params.estimator_seed))
-        return cls(filter=ParticleFilter(model, params.estimator, rng))
+        return cls(estimator=FilterState.unstarted(rng))
+
+    @classmethod
+    def without_estimator(cls) -> EcuState:
+        """A state whose steps run the arbiter alone (driver only, no estimates)."""
+        return cls(estimator=None)
 
 
 def warm_up_kernels(vehicle: VehicleParams) -> None:
@@ -220,21 +264,35 @@ def warm_up_kernels(vehicle: VehicleParams) -> None:
     """
     model = LongitudinalModel(vehicle)
     params = EstimatorParams(n_particles=64, resample_threshold=1.0)
-    pf = ParticleFilter(model, params, np.random.Generator(np.random.SFC64(0)))
+    pf = ParticleFilter(model, params)
     speed_m_s = 10.0
     omega = speed_m_s / vehicle.radius_m
     meas = Measurements(speed_m_s, (omega, omega, omega, omega))
-    pf.initialise(meas)
+    state = pf.initialise(FilterState.unstarted(np.random.Generator(np.random.SFC64(0))), meas)
     # Two steps: the first resamples, the second runs its deferred move.
-    pf.step(meas, 0.0, 0.0, 0.01, None)
-    pf.step(meas, 0.0, 0.0, 0.01, None)
+    _, state = pf.step(state, meas, 0.0, 0.0, 0.01, None)
+    est, state = pf.step(state, meas, 0.0, 0.0, 0.01, None)
     fz_r = model.wheel_loads_n(0.0)[1]
+    belief = est.belief
     dcee_action(
-        pf.particles, pf.weights, model, 0.0, 0.0, fz_r, 0.02, 0.01,
-        (0.0, 1.0, -1.0), (-100.0, 100.0), 10.0, 0.5, 16, 2, 1,
-    )  # fmt: skip
-    mu_and_slope_particles(0.1, *pf.particles[3:7])
-    capped_force_n(pf.weights, pf.particles[5], fz_r, 0.0)
+        belief,
+        DceeInput(
+            rear_prev_nm=0.0,
+            body_accel_m_s2=0.0,
+            fz_rear_n=fz_r,
+            horizon_s=0.02,
+            period_s=0.01,
+            torque_limits_nm=(-100.0, 100.0),
+            max_step_nm=10.0,
+            wheel_variance_rad2_s2=0.5,
+        ),
+        TvalTuning(
+            increments_nm=(0.0, 1.0, -1.0), dcee_particles=16, dcee_substeps=2, horizon_steps=1
+        ),
+        model,
+    )
+    mu_and_slope_particles(0.1, *est.belief.magic_formula)
+    capped_force_n(est.belief.weights, est.belief.d, fz_r, 0.0)
 
 
 def _towards(current: Torques, target: Torques, step_nm: float) -> Torques:
@@ -324,18 +382,51 @@ def arbitrate(
     ramp_nm = params.fallback_ramp_nm_s * params.period_ns / NS_PER_S
     rate_nm = params.vehicle.max_torque_rate_nm_s * params.period_ns / NS_PER_S
     prev = state.torque_nm
-
     if target is None:
-        hold_until = state.hold_until_ns
-        if not state.driver_lost:
-            hold_until = t_ns + params.fallback_hold_ns
-        cut: Torques = (min(prev[0], 0.0), min(prev[1], 0.0), min(prev[2], 0.0), min(prev[3], 0.0))
-        out = cut if t_ns < hold_until else _towards(cut, ZERO_TORQUES, ramp_nm)
-        out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
-        mode = Mode.INIT if state.mode is Mode.INIT else Mode.NO_DRIVER_DEMAND
-        new = replace(state, mode=mode, torque_nm=out, hold_until_ns=hold_until, driver_lost=True)
-        return out, new
+        return _without_driver_demand(t_ns, state, params, ramp_nm, rate_nm)
+    out, mode, hold_until, offset = _mode_output(t_ns, target, sensors_ok, state, params)
+    if brake:
+        out = _no_drive(out)
+        if mode is Mode.FALLBACK_RAMP:
+            offset = _minus(out, target)  # what is left of the difference, braking
+    out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
+    new = replace(
+        state,
+        mode=mode,
+        torque_nm=out,
+        hold_until_ns=hold_until,
+        fault_active=not sensors_ok,
+        driver_lost=False,
+        ramp_offset_nm=offset if mode is Mode.FALLBACK_RAMP else ZERO_TORQUES,
+    )
+    return out, new
 
+
+def _without_driver_demand(
+    t_ns: int, state: EcuState, params: EcuParams, ramp_nm: float, rate_nm: float
+) -> tuple[Torques, EcuState]:
+    """``NO_DRIVER_DEMAND`` (module docstring): drive torque cut, brake torque held, ramped."""
+    prev = state.torque_nm
+    hold_until = state.hold_until_ns
+    if not state.driver_lost:
+        hold_until = t_ns + params.fallback_hold_ns
+    cut: Torques = (min(prev[0], 0.0), min(prev[1], 0.0), min(prev[2], 0.0), min(prev[3], 0.0))
+    out = cut if t_ns < hold_until else _towards(cut, ZERO_TORQUES, ramp_nm)
+    out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
+    mode = Mode.INIT if state.mode is Mode.INIT else Mode.NO_DRIVER_DEMAND
+    new = replace(state, mode=mode, torque_nm=out, hold_until_ns=hold_until, driver_lost=True)
+    return out, new
+
+
+def _mode_output(
+    t_ns: int, target: Torques, sensors_ok: bool, state: EcuState, params: EcuParams
+) -> tuple[Torques, Mode, int, Torques]:
+    """The mode's output towards ``target`` (module docstring), before brake and rate limit.
+
+    Returns the output, the mode, the hold's end and the ramp's remaining offset.
+    """
+    ramp_nm = params.fallback_ramp_nm_s * params.period_ns / NS_PER_S
+    prev = state.torque_nm
     mode = state.mode
     hold_until = state.hold_until_ns
     offset = ZERO_TORQUES
@@ -366,21 +457,7 @@ def arbitrate(
     else:
         out = target
         mode = Mode.DRIVER_ONLY
-    if brake:
-        out = _no_drive(out)
-        if mode is Mode.FALLBACK_RAMP:
-            offset = _minus(out, target)  # what is left of the difference, braking
-    out = _towards(prev, _clamp(out, params.vehicle), rate_nm)
-    new = replace(
-        state,
-        mode=mode,
-        torque_nm=out,
-        hold_until_ns=hold_until,
-        fault_active=not sensors_ok,
-        driver_lost=False,
-        ramp_offset_nm=offset if mode is Mode.FALLBACK_RAMP else ZERO_TORQUES,
-    )
-    return out, new
+    return out, mode, hold_until, offset
 
 
 def _no_drive(torques: Torques) -> Torques:
@@ -439,24 +516,25 @@ def _measurements(inputs: EcuInputs) -> Measurements:
 
 def _run_estimator(
     inputs: EcuInputs, state: EcuState, params: EcuParams, sensors_ok: bool, applied: Torques
-) -> Estimate | None:
-    """One filter step with the torques applied over the last cycle (None: not running yet)."""
-    pf = state.filter
-    if pf is None:
-        return None
+) -> tuple[Estimate | None, FilterState | None]:
+    """One filter step with the torques applied over the last cycle, and the filter's state.
+
+    The estimate is None while the filter has not drawn its cloud (it does so in the
+    first cycle with fresh, valid wheel speeds and GNSS) and without an estimator.
+    """
+    fs = state.estimator
+    if fs is None:
+        return None, None
+    pf = params.particle_filter
     meas = _measurements(inputs)
-    if not pf.initialised:
+    if not fs.initialised:
         if sensors_ok and meas.speed_m_s is not None and meas.wheel_speeds_rad_s is not None:
-            pf.initialise(meas)
-        return None
+            fs = pf.initialise(fs, meas)
+        return None, fs
     t = applied
-    return pf.step(
-        meas,
-        0.5 * (t[0] + t[1]),
-        0.5 * (t[2] + t[3]),
-        params.period_ns / NS_PER_S,
-        _rain_state(inputs),
-    )
+    front_nm, rear_nm = 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3])
+    dt_s = params.period_ns / NS_PER_S
+    return pf.step(fs, meas, front_nm, rear_nm, dt_s, _rain_state(inputs))
 
 
 def _rain_state(inputs: EcuInputs) -> str | None:
@@ -487,14 +565,14 @@ def _published(
         )
     estimate = TvalEstimate(
         valid=True,
-        mu_front=_clip(est.mu_front, -2.0, 2.0),
-        mu_rear=_clip(est.mu_rear, -2.0, 2.0),
-        peak_mu=_clip(est.peak_mu, 0.0, 2.0),
-        peak_mu_std=_clip(est.peak_mu_std, 0.0, 0.5),
-        fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, 5000.0),
+        mu_front=_clip(est.mu_front, -MU_MAX, MU_MAX),
+        mu_rear=_clip(est.mu_rear, -MU_MAX, MU_MAX),
+        peak_mu=_clip(est.peak_mu, 0.0, PEAK_MU_MAX),
+        peak_mu_std=_clip(est.peak_mu_std, 0.0, PEAK_MU_STD_MAX),
+        fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, FMAX_REAR_STD_MAX_N),
     )
     d_low = max(est.peak_mu - STOP_CONFIDENCE_Z * est.peak_mu_std, STOP_MIN_FRICTION)
-    speed = float(est.mean[0])
+    speed = est.belief.speed_m_s
     stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), 0.0, STOP_DIST_MAX_M)
     v_crit: float | None = None
     k_us: float | None = None
@@ -517,58 +595,94 @@ def _published(
     return estimate, safety, learning
 
 
+@dataclass(frozen=True, slots=True)
+class _Readings:
+    """What one cycle's inputs say, once checked (:func:`_read`)."""
+
+    inputs: EcuInputs
+    """The inputs with the wheel speeds' plausibility applied."""
+    frozen: FrozenCheck
+    wheels: WheelCheck
+    brake: bool
+    """The brake pedal is pressed (a valid ``DRIVER_DEMAND`` says so)."""
+    target: Torques | None
+    """The driver's wheel torques (None: no valid request)."""
+    gnss_ok: bool
+    sensors_ok: bool
+    """Wheel speeds and GNSS valid."""
+    fallback: bool
+    """``MCU_STATUS`` reports the motor controller's own fallback."""
+    applied: Torques
+    """The torques applied over the last cycle (:func:`applied_torques`)."""
+
+
+def _read(inputs: EcuInputs, state: EcuState, params: EcuParams) -> _Readings:
+    """Check this cycle's inputs and derive what the stages need from them."""
+    inputs, frozen, wheels = _checked_wheels(inputs, state, params)
+    brake = _brake_pressed(inputs)
+    target = _driver_target(inputs, params.vehicle, brake)
+    gnss_ok = _gnss_ok(inputs)
+    fallback = mcu_fallback(inputs)
+    return _Readings(
+        inputs=inputs,
+        frozen=frozen,
+        wheels=wheels,
+        brake=brake,
+        target=target,
+        gnss_ok=gnss_ok,
+        sensors_ok=inputs.wheel_speeds.valid and gnss_ok,
+        fallback=fallback,
+        applied=applied_torques(fallback, target, state, params),
+    )
+
+
 def _controller(
-    inputs: EcuInputs,
-    est: Estimate | None,
-    state: EcuState,
-    params: EcuParams,
-    sensors_ok: bool,
-    target: Torques | None,
-    degraded: bool,
-    applied: Torques,
-    fallback: bool,
+    r: _Readings, est: Estimate | None, state: EcuState, params: EcuParams, held_off: bool
 ) -> tuple[TvalDecision | None, TvalState]:
-    """Run the TVAL controller when there is a belief and a driver request to work with."""
-    pf = state.filter
+    """Run the TVAL controller when there is a belief and a driver request to work with.
+
+    ``held_off``: TVAL's request is off (degraded runtime, or a frame withheld by the
+    encoder), so w1 ramps down.
+    """
+    inputs, target, applied = r.inputs, r.target, r.applied
+    model = params.particle_filter.model
     drv = inputs.driver.message
-    if est is None or pf is None or drv is None or target is None:
+    if est is None or drv is None or target is None:
         return None, replace(state.tval, count=0)
     road_changed = est.reinitialised or est.retro_reset
     allowed = (
-        sensors_ok
+        r.sensors_ok
+        and not r.brake
         and inputs.driver.valid
         and drv.accel_request_valid
         and state.mode in NORMAL_MODES
         and not road_changed
-        and not fallback
+        and not r.fallback
     )
     tval_state = state.tval
     if road_changed:
         # The belief the TVAL action was built on is gone: drop the action (at the
         # motor's rate) and start the DCEE again from the driver's torques.
         tval_state = TvalState(rear_nm=target[2])
-    fz_f, fz_r = pf.model.wheel_loads_n(est.accel_m_s2)
-    return tval_step(
-        pf.particles,
-        pf.weights,
-        est.mean,
-        est.peak_mu,
-        pf.model,
-        fz_f,
-        fz_r,
-        drv.accel_request_m_s2,
-        target,
-        est.mu_rear * est.fz_rear_n,
-        0.5 * (applied[2] + applied[3]),
-        _measured_rear_slip(inputs, float(est.mean[0]), pf.model.radius_m),
-        allowed,
-        degraded,
-        tval_state,
+    fz_f, fz_r = model.wheel_loads_n(est.accel_m_s2)
+    tval_input = TvalInput(
+        demand=Demand(drv.accel_request_m_s2, target, fz_f, fz_r),
+        rear=RearFeedback(
+            force_n=est.mu_rear * est.fz_rear_n,
+            applied_nm=0.5 * (applied[2] + applied[3]),
+            slip=_measured_rear_slip(inputs, est.belief.speed_m_s, model.radius_m),
+        ),
+        allowed=allowed,
+        degraded=held_off,
+    )
+    setup = TvalSetup(
+        model,
         params.tuning,
         params.policy,
         params.period_ns,
         params.estimator.wheel_speed_variance_rad2_s2,
     )
+    return tval_step(est.belief, tval_input, tval_state, setup)
 
 
 def _overrun_policy(overrun: bool, state: EcuState, params: EcuParams) -> tuple[int, int, bool]:
@@ -599,7 +713,7 @@ def _measured_rear_slip(inputs: EcuInputs, speed_m_s: float, radius_m: float) ->
 
 
 def _blended(target: Torques | None, decision: TvalDecision | None) -> Torques | None:
-    if target is None or decision is None or decision.weight <= 0.0:
+    if target is None or decision is None or decision.blend_weight <= 0.0:
         return target
     return decision.vehicle_nm
 
@@ -608,9 +722,9 @@ def _tval_mode(mode: Mode, decision: TvalDecision | None, policy: TvalPolicy) ->
     """The reported mode in the normal modes (module docstring)."""
     if mode is not Mode.DRIVER_ONLY or decision is None:
         return mode
-    if decision.weight >= 1.0:
+    if decision.blend_weight >= 1.0:
         return Mode.TVAL_ACTIVE
-    if decision.weight > 0.0:
+    if decision.blend_weight > 0.0:
         return Mode.TVAL_RAMP_UP if decision.rising else Mode.TVAL_RAMP_DOWN
     inhibited = decision.req_energy and not (
         decision.req_stability and decision.req_availability and decision.req_speed
@@ -646,98 +760,125 @@ def ecu_step(
     outputs, state
         What to send this cycle and the state for the next.
     """
-    inputs, frozen, wheels = _checked_wheels(inputs, state, params)
-    brake = _brake_pressed(inputs)
-    target = _driver_target(inputs, params.vehicle, brake)
-    gnss_ok = _gnss_ok(inputs)
-    sensors_ok = inputs.wheel_speeds.valid and gnss_ok
-    fallback = mcu_fallback(inputs)
-    applied = applied_torques(fallback, target, state, params)
-    est = _run_estimator(inputs, state, params, sensors_ok, applied)
+    r = _read(inputs, state, params)
+    est, filter_state = _run_estimator(r.inputs, state, params, r.sensors_ok, r.applied)
     if probe is not None:
         probe()
-    h = inputs.health
+    h, t = inputs.health, inputs.t_ns
     overrun_run, clean_run, degraded = _overrun_policy(h.overrun_last_cycle, state, params)
-    t = inputs.t_ns
     tx_until = t + EVENT_FLAG_NS if h.tx_error_last_cycle else state.tx_flag_until_ns
     tx_fault = t < tx_until
-    decision, tval_state = _controller(
-        inputs,
-        est,
-        state,
-        params,
-        sensors_ok and not brake,
-        target,
-        degraded or tx_fault,
-        applied,
-        fallback,
-    )
+    decision, tval_state = _controller(r, est, state, params, degraded or tx_fault)
     if probe is not None:
         probe()
-    torques, new_state = arbitrate(
-        inputs.t_ns, _blended(target, decision), sensors_ok, state, params, brake
-    )
-    until = t + EVENT_FLAG_NS  # an estimator event's flag shows this long
+    blended = _blended(r.target, decision)
+    torques, new_state = arbitrate(t, blended, r.sensors_ok, state, params, r.brake)
     new_state = replace(
         new_state,
+        estimator=filter_state,
         mode=_tval_mode(new_state.mode, decision, params.policy),
         tval=tval_state,
-        applied_nm=applied,
-        frozen=frozen,
-        wheels=wheels,
+        applied_nm=r.applied,
+        frozen=r.frozen,
+        wheels=r.wheels,
         overrun_run=overrun_run,
         clean_run=clean_run,
         degraded=degraded,
-        reinit_flag_until_ns=(
-            until if est is not None and est.reinitialised else state.reinit_flag_until_ns
-        ),
-        rejected_flag_until_ns=(
-            until if est is not None and est.rejected_measurements else state.rejected_flag_until_ns
-        ),
-        retro_flag_until_ns=(
-            until if est is not None and est.retro_reset else state.retro_flag_until_ns
-        ),
         tx_flag_until_ns=tx_until,
     )
-    estimate, safety, learning = _published(est, decision, sensors_ok)
-    active = decision is not None and decision.weight > 0.0
-    status = TvalStatus(
-        mode=new_state.mode,
-        blend_weight=decision.weight if active and decision is not None else 0.0,
-        req_energy=decision is not None and decision.req_energy,
-        req_stability=decision is not None and decision.req_stability,
-        req_availability=decision is not None and decision.req_availability,
-        req_speed=decision is not None and decision.req_speed,
-        req_active=decision is not None and decision.req_active,
-        fault_wheel_speeds=not inputs.wheel_speeds.valid,
-        fault_gnss=not gnss_ok,
-        fault_driver_demand=target is None,
-        fault_rain_light=_rain_state(inputs) is None,
-        fault_overrun=h.overrun_last_cycle or degraded,
-        fault_estimator=not estimate.valid,
-        est_reinit=t < new_state.reinit_flag_until_ns,
-        est_meas_rejected=t < new_state.rejected_flag_until_ns,
-        est_retro_reset=t < new_state.retro_flag_until_ns,
-        fault_mcu=fallback,
-        brake_override=brake,
-        fault_tx=tx_fault,
+    new_state = _event_flags(new_state, est, t)
+    estimate, safety, learning = _published(est, decision, r.sensors_ok)
+    faults = _Faults(
+        wheel_speeds=not r.inputs.wheel_speeds.valid,
+        gnss=not r.gnss_ok,
+        driver_demand=r.target is None,
+        rain_light=_rain_state(r.inputs) is None,
+        overrun=h.overrun_last_cycle or degraded,
+        estimator=not estimate.valid,
+        mcu=r.fallback,
+        tx=tx_fault,
     )
-    counters = state.filter.counters if state.filter is not None else None
-    diag_est = TvalDiagEst(
-        resample_count=counters.resamples if counters else 0,
-        reinit_count=counters.reinits if counters else 0,
-        meas_reject_count=counters.rejected_measurements if counters else 0,
-        retro_reset_count=counters.retro_resets if counters else 0,
-    )
+    ess = None if est is None else est.ess
     outputs = EcuOutputs(
         torque_cmd=TorqueCommand(torques),
-        status=status,
+        status=_status(new_state, decision, faults, r.brake, t),
         estimate=estimate,
         safety=safety,
-        diag=TvalDiag(
-            h.step_time_us, h.overrun_count, None if est is None else est.ess, h.rx_fault_count
-        ),
-        diag_est=diag_est,
+        diag=TvalDiag(h.step_time_us, h.overrun_count, ess, h.rx_fault_count),
+        diag_est=_diag_est(filter_state),
         learning=learning,
     )
     return outputs, new_state
+
+
+def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> EcuState:
+    """The estimator events' flags: each shows for :data:`EVENT_FLAG_NS` after the event."""
+    if est is None:
+        return state
+    until = t_ns + EVENT_FLAG_NS
+    return replace(
+        state,
+        reinit_flag_until_ns=until if est.reinitialised else state.reinit_flag_until_ns,
+        rejected_flag_until_ns=(
+            until if est.rejected_measurements else state.rejected_flag_until_ns
+        ),
+        retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class _Faults:
+    """The fault flags of ``TVAL_STATUS`` in one cycle."""
+
+    wheel_speeds: bool
+    gnss: bool
+    driver_demand: bool
+    rain_light: bool
+    overrun: bool
+    estimator: bool
+    mcu: bool
+    tx: bool
+
+
+def _status(
+    state: EcuState, decision: TvalDecision | None, faults: _Faults, brake: bool, t_ns: int
+) -> TvalStatus:
+    """``TVAL_STATUS`` of one cycle.
+
+    The mode, w1 and the requests of the controller's decision, the faults, and the
+    estimator events still flagged at ``t_ns``.
+    """
+    d = decision
+    active = d is not None and d.blend_weight > 0.0
+    return TvalStatus(
+        mode=state.mode,
+        blend_weight=d.blend_weight if active and d is not None else 0.0,
+        req_energy=d is not None and d.req_energy,
+        req_stability=d is not None and d.req_stability,
+        req_availability=d is not None and d.req_availability,
+        req_speed=d is not None and d.req_speed,
+        req_active=d is not None and d.req_active,
+        fault_wheel_speeds=faults.wheel_speeds,
+        fault_gnss=faults.gnss,
+        fault_driver_demand=faults.driver_demand,
+        fault_rain_light=faults.rain_light,
+        fault_overrun=faults.overrun,
+        fault_estimator=faults.estimator,
+        est_reinit=t_ns < state.reinit_flag_until_ns,
+        est_meas_rejected=t_ns < state.rejected_flag_until_ns,
+        est_retro_reset=t_ns < state.retro_flag_until_ns,
+        fault_mcu=faults.mcu,
+        brake_override=brake,
+        fault_tx=faults.tx,
+    )
+
+
+def _diag_est(filter_state: FilterState | None) -> TvalDiagEst:
+    """``TVAL_DIAG_EST``: the filter's event counts since start (0 without an estimator)."""
+    c = filter_state.counters if filter_state is not None else None
+    return TvalDiagEst(
+        resample_count=c.resamples if c else 0,
+        reinit_count=c.reinits if c else 0,
+        meas_reject_count=c.rejected_measurements if c else 0,
+        retro_reset_count=c.retro_resets if c else 0,
+    )

@@ -30,16 +30,15 @@ import numpy as np
 import numpy.typing as npt
 
 from tval_ecu.can import frames
-from tval_ecu.can.bus import data_frame, drain, feed
-from tval_ecu.can.dbc import CanDatabase, EncodeError, MessageCodec, SignalValue
-from tval_ecu.can.e2e import COUNTER_MODULO
+from tval_ecu.can.bus import drain, feed
+from tval_ecu.can.dbc import CanDatabase, EncodeError, SignalValue
 from tval_ecu.can.monitor import MessageMonitor, ReceiveMonitor
+from tval_ecu.can.transmitter import Transmitter
 from tval_ecu.config import EcuConfig
 from tval_ecu.core.messages import EcuInputs, EcuOutputs, Received, RuntimeHealth, RxStatus
 from tval_ecu.core.step import EcuState, ecu_step, warm_up_kernels
 from tval_ecu.runtime.clock import Clock
-from tval_ecu.runtime.memory import keep_heap
-from tval_ecu.runtime.threads import single_threaded_blas
+from tval_ecu.runtime.process import check_prepared
 
 #: DBC node name of the ECU.
 ECU_NODE = "TVAL_ECU"
@@ -144,7 +143,7 @@ class EcuCounters:
 
 @dataclass(frozen=True, slots=True)
 class _Tx:
-    codec: MessageCodec
+    transmitter: Transmitter
     every: int
     signals: Callable[[EcuOutputs], dict[str, SignalValue]]
 
@@ -162,12 +161,18 @@ class EcuApp:
         Bus to receive from and send on (python-can).
     clock
         Clock that measures the step time (simulated in lock-step).
+
+    Raises
+    ------
+    tval_ecu.runtime.process.ProcessNotPreparedError
+        The process was not prepared (:func:`~tval_ecu.runtime.process.prepare_process`).
+    EcuSetupError
+        The DBC and the configuration do not fit together.
     """
 
     def __init__(self, db: CanDatabase, config: EcuConfig, bus: can.BusABC, clock: Clock) -> None:
+        check_prepared()  # heap and BLAS settings: the entry point's (runtime.process)
         check_torque_limits(db, config)
-        keep_heap()  # once per process: no page faults on the cycle's temporaries
-        single_threaded_blas()  # once per process: the same sums on any number of cores
         warm_up_kernels(config.step.vehicle)  # no cycle compiles or loads a kernel
         self.db = db
         self.config = config
@@ -185,9 +190,8 @@ class EcuApp:
                     f"{name}: cycle time {codec.spec.cycle_ns} ns is not a multiple of the "
                     f"ECU period {period} ns"
                 )
-            txs.append(_Tx(codec, codec.spec.cycle_ns // period, fn))
+            txs.append(_Tx(Transmitter(codec), codec.spec.cycle_ns // period, fn))
         self._tx = tuple(txs)
-        self._tx_counter = dict.fromkeys((t.codec.spec.name for t in self._tx), 0)
         self._rx: dict[str, MessageMonitor] = {}
         for name in frames.ECU_RX_DECODERS:
             if name not in self.monitor.by_name:
@@ -294,23 +298,19 @@ class EcuApp:
         return outputs
 
     def _encode_due(self, outputs: EcuOutputs, t_ns: int) -> list[can.Message]:
-        """Frames of the messages due this cycle, counter and CRC applied by the codec."""
+        """Frames of the messages due this cycle, counter and CRC applied last."""
         c = self.counters
         out_frames: list[can.Message] = []
         self._tx_error_last = False
         for tx in self._tx:
             if c.cycles % tx.every:
                 continue
-            name = tx.codec.spec.name
             try:
-                data = tx.codec.encode(tx.signals(outputs), self._tx_counter[name])
+                out_frames.append(tx.transmitter.frame(tx.signals(outputs), t_ns))
             except EncodeError:
                 # The step clamps every value it sends; reaching this is a bug, and the
                 # frame is withheld (the receiver times out to its fallback) rather than
                 # sent with an invented value; the next TVAL_STATUS shows FAULT_TX.
                 c.encode_errors += 1
                 self._tx_error_last = True
-                continue
-            self._tx_counter[name] = (self._tx_counter[name] + 1) % COUNTER_MODULO
-            out_frames.append(data_frame(tx.codec.spec.frame_id, data, t_ns))
         return out_frames

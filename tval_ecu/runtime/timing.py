@@ -212,7 +212,7 @@ def run_timing(
     finally:
         feeder.shutdown()
         ecu_bus.shutdown()
-    pf = app.state.filter
+    pf = app.state.estimator
     return TimingResult(
         period_ns=period,
         particles=config.step.estimator.n_particles,

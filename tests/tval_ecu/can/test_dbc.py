@@ -86,6 +86,19 @@ def test_required_messages_signals_cycle_times_and_units():
         assert DB[name].spec.cycle_ns == 10_000_000
 
 
+def test_the_steps_limits_of_the_published_figures_are_the_dbcs_ranges():
+    from tval_ecu.core.step import PUBLISHED_SIGNAL_RANGES
+
+    published = {
+        (c.spec.name, s.name): (s.minimum, s.maximum)
+        for c in DB.sent_by("TVAL_ECU")
+        for s in c.spec.data_signals
+        if c.spec.name in ("TVAL_ESTIMATE", "TVAL_SAFETY", "TVAL_LEARNING")
+        and not s.name.endswith("_VALID")
+    }
+    assert published == PUBLISHED_SIGNAL_RANGES
+
+
 def test_control_messages_carry_counter_and_crc_with_distinct_data_ids():
     ids = []
     for name in (*CONTROL, "TVAL_STATUS", "TVAL_ESTIMATE", "TVAL_SAFETY", "MCU_STATUS"):

@@ -135,7 +135,9 @@ _PREDICT_SCRIPT = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from tval_ecu.core.controller.dcee import dcee_action
+    from tval_ecu.core.controller.dcee import DceeInput, dcee_action
+    from tval_ecu.core.controller.tuning import TvalTuning
+    from tval_ecu.core.estimator.belief import Belief
     from tval_ecu.core.estimator.model import LongitudinalModel
     from tval_ecu.vehicle import load_vehicle
     model = LongitudinalModel(load_vehicle())
@@ -149,10 +151,11 @@ _PREDICT_SCRIPT = textwrap.dedent(
     out = model.predict(x, 120.0, -350.0, 4100.0, 3900.0, 0.01)
     w = np.full(1001, 1.0 / 1001)
     increments = (0.0, 1.0, -1.0, 10.0, -10.0, 100.0, -100.0)
-    dcee = dcee_action(
-        x, w, model, 400.0, 0.4, 3900.0, 0.05, 0.01, increments, (-2000.0, 2000.0),
-        200.0, 0.5, 1001, 4, 3,
+    tuning = TvalTuning(
+        increments_nm=increments, dcee_particles=1001, dcee_substeps=4, horizon_steps=3
     )
+    inputs = DceeInput(400.0, 0.4, 3900.0, 0.05, 0.01, (-2000.0, 2000.0), 200.0, 0.5)
+    dcee = dcee_action(Belief(x, w, x @ w), inputs, tuning, model)
     sys.stdout.write(
         np.concatenate([x.ravel(), out.mu_front, out.accel_m_s2, dcee.costs_n]).tobytes().hex()
     )

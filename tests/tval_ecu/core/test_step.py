@@ -55,7 +55,7 @@ def inputs(
 
 
 def run(seq, state=None):
-    state = state or EcuState()
+    state = state or EcuState.without_estimator()
     outs = []
     for inp in seq:
         out, state = ecu_step(inp, state, PARAMS)
@@ -204,7 +204,7 @@ def test_outputs_stay_inside_the_vehicle_limits_and_estimates_are_not_invented()
     assert out.status.blend_weight == 0.0 and out.diag.ess is None
 
 
-def test_step_is_pure_same_inputs_same_outputs():
+def test_the_arbiter_alone_is_pure_same_inputs_same_outputs():
     seq = [
         inputs(k, 0.5 * np.sin(k / 7), wheels=OK if k % 50 < 40 else RxStatus.TIMEOUT)
         for k in range(300)
@@ -212,6 +212,77 @@ def test_step_is_pure_same_inputs_same_outputs():
     a, sa = run(seq)
     b, sb = run(seq)
     assert a == b and sa == sb
+
+
+def same(a, b):
+    """Whether two values are equal: arrays by dtype, shape and bytes, NaN equal to NaN."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (
+            isinstance(a, np.ndarray)
+            and isinstance(b, np.ndarray)
+            and (a.dtype, a.shape) == (b.dtype, b.shape)
+            and a.tobytes() == b.tobytes()
+        )
+    if dataclasses.is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(
+            same(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+        )
+    if isinstance(a, tuple | list):
+        return type(a) is type(b) and len(a) == len(b) and all(map(same, a, b))
+    if isinstance(a, dict):
+        return isinstance(b, dict) and a.keys() == b.keys() and all(same(a[k], b[k]) for k in a)
+    if isinstance(a, float) and a != a:
+        return isinstance(b, float) and b != b
+    return type(a) is type(b) and a == b
+
+
+def test_the_step_with_the_estimator_is_pure():
+    """The full step (filter, controller, arbiter): from one state and the same inputs,
+    two calls give the same outputs and the same next state to the byte, share no array
+    with each other, and leave the state they started from as it was; across cycles that
+    resample, run a deferred move, gate a measurement and reset on a rain change."""
+    params = dataclasses.replace(
+        PARAMS, estimator=dataclasses.replace(PARAMS.estimator, n_particles=300)
+    )
+    state = EcuState.initial(params)
+    for k in range(40):
+        _, state = ecu_step(inputs(k, 0.5, fresh=True), state, params)
+    seen = {"resampled": 0, "moved": 0, "gated": 0, "retro": 0}
+    for k in range(40, 160):
+        x = inputs(k, 0.5 + 0.5 * np.sin(k / 9), fresh=True)
+        if k == 100:  # a wheel speed far from the cloud: gated out
+            x = dataclasses.replace(
+                x,
+                wheel_speeds=Received(
+                    WheelSpeeds((wheel_omega(k) - 15.0,) + (20.0,) * 3), OK, True
+                ),
+            )
+        if k >= 130:
+            x = dataclasses.replace(x, rain_light=Received(RainLight("wet", 0.0), OK))
+        assert state.estimator is not None
+        before = copy.deepcopy(state)
+        out_a, a = ecu_step(x, state, params)
+        out_b, b = ecu_step(x, state, params)
+        assert same(out_a, out_b) and same(a, b)
+        assert same(state, before)  # the input state is unchanged
+        assert a.estimator is not None and b.estimator is not None
+        assert not np.shares_memory(a.estimator.particles, b.estimator.particles)
+        assert not np.shares_memory(a.estimator.particles, state.estimator.particles)
+        assert not np.shares_memory(a.estimator.weights, state.estimator.weights)
+        seen["resampled"] += a.estimator.pending is not None
+        seen["moved"] += state.estimator.pending is not None
+        seen["gated"] += out_a.status.est_meas_rejected and k == 100
+        seen["retro"] += out_a.status.est_retro_reset and k == 130
+        state = a
+    assert all(seen.values()), seen
+
+
+def test_a_state_without_an_estimator_is_built_only_on_purpose():
+    with pytest.raises(TypeError):
+        EcuState()  # type: ignore[call-arg]
+    out, state = ecu_step(inputs(0), EcuState.without_estimator(), PARAMS)
+    assert state.estimator is None and not out.estimate.valid
+    assert EcuState.initial(PARAMS).estimator is not None
 
 
 def test_bad_parameters_raise():
@@ -227,7 +298,9 @@ def test_applied_torques_follow_the_mcus_own_fallback_at_the_motor_rate():
     rate, not the ECU's commands; a silent, invalid or normal MCU_STATUS leaves them the
     commands."""
     commanded = (-500.0, -500.0, 900.0, 900.0)
-    state = dataclasses.replace(EcuState(), torque_nm=commanded, applied_nm=commanded)
+    state = dataclasses.replace(
+        EcuState.without_estimator(), torque_nm=commanded, applied_nm=commanded
+    )
     target = drv(0.5)
 
     def with_mcu(mcu):
@@ -259,15 +332,15 @@ def test_an_mcu_fallback_hands_tval_back_and_shows_on_tval_status():
     state = EcuState.initial(params)
     for k in range(60):
         _, state = ecu_step(inputs(k, 0.5, fresh=True), state, params)
-    assert state.filter is not None and state.filter.initialised
+    assert state.estimator is not None and state.estimator.initialised
     active = dataclasses.replace(state, tval=TvalState(count=100, energy_on=True))
     normal = dataclasses.replace(
         inputs(60, 0.5, fresh=True), mcu=Received(McuStatus(False, False, 0), OK)
     )
     fallback = dataclasses.replace(normal, mcu=Received(McuStatus(True, True, 0), OK))
-    out, _ = ecu_step(normal, copy.deepcopy(active), params)
+    out, _ = ecu_step(normal, active, params)
     assert out.status.blend_weight > 0.9 and not out.status.fault_mcu
-    out, new = ecu_step(fallback, copy.deepcopy(active), params)
+    out, new = ecu_step(fallback, active, params)
     assert out.status.blend_weight == 0.0 and out.status.fault_mcu
     assert not out.status.req_active and new.tval.count == 0
 
@@ -317,7 +390,7 @@ def test_a_pressed_brake_hands_tval_back_at_once_and_requests_no_drive_torque():
     raised; without the brake the same request drives."""
     state = _learning_state(SMALL)
     prev = state.torque_nm
-    braked, free = state, copy.deepcopy(state)  # (the filter is changed in place)
+    braked, free = state, state
     for k in range(60, 80):
         out, braked = ecu_step(with_driver(inputs(k, fresh=True), 6.0, True), braked, SMALL)
         assert out.status.brake_override and out.status.blend_weight == 0.0
@@ -362,9 +435,9 @@ def test_one_implausible_wheel_never_turns_the_drivers_demand_into_the_opposite_
 
 def test_rain_light_at_sna_is_a_rain_light_fault():
     sna = dataclasses.replace(inputs(0), rain_light=Received(RainLight(None, 0.0), OK, True))
-    out, _ = ecu_step(sna, EcuState(), PARAMS)
+    out, _ = ecu_step(sna, EcuState.without_estimator(), PARAMS)
     assert out.status.fault_rain_light
-    out, _ = ecu_step(inputs(0), EcuState(), PARAMS)
+    out, _ = ecu_step(inputs(0), EcuState.without_estimator(), PARAMS)
     assert not out.status.fault_rain_light
 
 

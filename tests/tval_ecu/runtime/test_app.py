@@ -9,25 +9,26 @@ import can
 import pytest
 from threadpoolctl import threadpool_info
 
-from tests.helpers import DB, REPO, P, received, run_cycles, send_inputs
+from tests.helpers import DB, REPO, P, input_transmitters, received, run_cycles, send_inputs
 from tval_ecu.can import frames
 from tval_ecu.cli import main as ecu_main
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.step import NORMAL_MODES
 from tval_ecu.runtime import app as app_module
+from tval_ecu.runtime import process as process_module
 from tval_ecu.runtime.app import EcuApp, EcuSetupError
 from tval_ecu.runtime.clock import SimulatedClock
-from tval_ecu.runtime.threads import single_threaded_blas
+from tval_ecu.runtime.process import ProcessNotPreparedError, prepare_process
 from tval_ecu.vehicle import default_vehicle_path
 
 
 def test_messages_go_out_at_their_dbc_cycle_times(buses):
     ecu_bus, bench = buses
     app = EcuApp(DB, with_particles(default_config(), 500), ecu_bus, SimulatedClock())
-    counters: dict[str, int] = {}
+    inputs = input_transmitters()
     ids_by_cycle = []
     for k in range(40):
-        send_inputs(bench, k, counters)
+        send_inputs(bench, k, inputs)
         app.cycle(k * P)
         ids_by_cycle.append(sorted(m.arbitration_id for m in received(bench)))
     assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106]
@@ -44,19 +45,19 @@ def test_messages_go_out_at_their_dbc_cycle_times(buses):
 def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, monkeypatch):
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
-    counters: dict[str, int] = {}
-    run_cycles(app, bench, counters, range(3))
+    inputs = input_transmitters()
+    run_cycles(app, bench, inputs, range(3))
 
     def broken(*args):
         raise ZeroDivisionError("injected")
 
     monkeypatch.setattr(app_module, "ecu_step", broken)
-    send_inputs(bench, 3, counters)
+    send_inputs(bench, 3, inputs)
     assert app.cycle(3 * P) is None
     assert received(bench) == []
     assert app.counters.step_errors == 1
     monkeypatch.undo()
-    send_inputs(bench, 4, counters)
+    send_inputs(bench, 4, inputs)
     assert app.cycle(4 * P) is not None
     sent = received(bench)
     assert [m.arbitration_id for m in sent] == [0x100, 0x101, 0x102, 0x103, 0x106]
@@ -68,15 +69,15 @@ def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, mon
 def test_a_frame_that_fails_to_encode_is_withheld_and_shows_as_fault_tx(buses, monkeypatch):
     ecu_bus, bench = buses
     app = EcuApp(DB, with_particles(default_config(), 500), ecu_bus, SimulatedClock())
-    counters: dict[str, int] = {}
-    run_cycles(app, bench, counters, range(3))
+    inputs = input_transmitters()
+    run_cycles(app, bench, inputs, range(3))
     real = frames.torque_cmd_signals
     monkeypatch.setattr(
         frames,
         "torque_cmd_signals",
         lambda msg: {**real(msg), "TORQUE_FL": 4000.0},  # outside the DBC's -2500..1500
     )
-    sent = run_cycles(app, bench, counters, range(3, 5))
+    sent = run_cycles(app, bench, inputs, range(3, 5))
     assert 0x100 not in {m.arbitration_id for m in sent}
     assert app.counters.encode_errors == 2
     status = [DB["TVAL_STATUS"].decode(m.data)[0] for m in sent if m.arbitration_id == 0x101]
@@ -98,6 +99,17 @@ def test_vehicle_torque_limits_wider_than_the_dbc_are_refused_at_start(buses):
         assert f"TVAL_TORQUE_CMD.{name}'s DBC range [-2500, 1500] N m" in message
 
 
+def test_an_ecu_is_built_only_in_a_prepared_process(buses, monkeypatch):
+    """EcuApp sets no process state: it refuses a process the entry point did not
+    prepare (heap and BLAS settings, runtime.process)."""
+    ecu_bus, _ = buses
+    monkeypatch.setattr(process_module, "_setup", None)
+    with pytest.raises(ProcessNotPreparedError, match="prepare_process"):
+        EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
+    prepare_process()
+    EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
+
+
 def test_a_flood_is_taken_in_bounded_slices(buses):
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SimulatedClock())
@@ -115,32 +127,35 @@ def test_a_flood_is_taken_in_bounded_slices(buses):
 _BLAS_SCRIPT = """
 import hashlib
 import can
-from tests.helpers import DB, P, received, send_inputs
+from tests.helpers import DB, P, input_transmitters, received, send_inputs
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import SimulatedClock
+from tval_ecu.runtime.process import prepare_process
+prepare_process()
 ecu = can.Bus(interface="virtual", channel="blas", preserve_timestamps=True)
 bench = can.Bus(interface="virtual", channel="blas", preserve_timestamps=True)
 app = EcuApp(DB, with_particles(default_config(), 20_000), ecu, SimulatedClock())
-counters = {}
+inputs = input_transmitters()
 h = hashlib.sha256()
 for k in range(60):
-    send_inputs(bench, k, counters)
+    send_inputs(bench, k, inputs)
     app.cycle(k * P)
     for m in received(bench):
         h.update(bytes(m.data))
-h.update(app.state.filter.particles.tobytes())
-h.update(app.state.filter.weights.tobytes())
+h.update(app.state.estimator.particles.tobytes())
+h.update(app.state.estimator.weights.tobytes())
 ecu.shutdown()
 bench.shutdown()
-print(app.state.filter.counters.steps, h.hexdigest())
+print(app.state.estimator.counters.steps, h.hexdigest())
 """
 
 
 def test_outputs_do_not_depend_on_the_number_of_blas_threads():
-    """The ECU runs numpy's BLAS on one thread (runtime.threads): at 20,000 particles the
-    filter's weighted means are dot products that OpenBLAS would split over its threads,
-    and their sums (so the frames and the belief) would depend on the machine's cores."""
+    """The process set-up runs numpy's BLAS on one thread (runtime.process): at 20,000
+    particles the filter's weighted means are dot products that OpenBLAS would split over
+    its threads, and their sums (so the frames and the belief) would depend on the
+    machine's cores."""
     results = []
     root = REPO
     for threads in ("1", "2"):
@@ -157,7 +172,7 @@ def test_outputs_do_not_depend_on_the_number_of_blas_threads():
         results.append(done.stdout.split())
     assert int(results[0][0]) > 30  # the filter ran
     assert results[0] == results[1]
-    assert single_threaded_blas()
+    assert prepare_process().blas_single_threaded
     assert all(i["num_threads"] == 1 for i in threadpool_info() if i["user_api"] == "blas")
 
 

@@ -18,9 +18,17 @@ import hypothesis.strategies as st
 import pytest
 from hypothesis import HealthCheck, given, seed, settings
 
-from tests.helpers import DB, P, received, run_cycles, send_inputs, wheel_omega
+from tests.helpers import (
+    DB,
+    P,
+    input_transmitters,
+    received,
+    run_cycles,
+    send_inputs,
+    wheel_omega,
+)
 from tval_ecu.can.bus import data_frame
-from tval_ecu.can.e2e import apply_e2e
+from tval_ecu.can.e2e import COUNTER_MODULO, apply_e2e
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import SimulatedClock
@@ -86,14 +94,14 @@ def check_safe(commands):
 @contextlib.contextmanager
 def warm_ecu(channel):
     """A running ECU (estimator initialised, TVAL may act) on a virtual bus: the app, the
-    bench's end of the bus, its counters and the commands sent while warming up."""
+    bench's end of the bus, its input transmitters and the commands sent while warming up."""
     ecu = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     bench = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
     try:
         app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
-        counters: dict[str, int] = {}
-        warm = run_cycles(app, bench, counters, range(WARM_CYCLES))
-        yield app, bench, counters, [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
+        inputs = input_transmitters()
+        warm = run_cycles(app, bench, inputs, range(WARM_CYCLES))
+        yield app, bench, inputs, [m for m in warm if m.arbitration_id == CMD.spec.frame_id]
     finally:
         ecu.shutdown()
         bench.shutdown()
@@ -116,11 +124,11 @@ def _settings(f, examples=EXAMPLES):
     keep_inputs=st.booleans(),
 )
 def test_random_frames_never_break_the_cycle_or_make_an_unsafe_torque(batches, keep_inputs):
-    with warm_ecu("fuzz") as (app, bench, counters, out):
+    with warm_ecu("fuzz") as (app, bench, inputs, out):
         for j, batch in enumerate(batches):
             k = WARM_CYCLES + j
             if keep_inputs:  # the real inputs go on among the garbage
-                send_inputs(bench, k, counters)
+                send_inputs(bench, k, inputs)
             for msg in batch:
                 bench.send(msg)
             app.cycle(k * P)
@@ -159,15 +167,15 @@ def test_stale_and_repeated_frames_are_never_taken_whatever_they_carry(data, cyc
     """After every genuine frame, any number of intact frames whose counters repeat it or
     lag it by up to 7 (the stale pair c-1, c among them): the monitor keeps the genuine
     content, and every command stays safe."""
-    with warm_ecu("fuzz-stale") as (app, bench, counters, out):
+    with warm_ecu("fuzz-stale") as (app, bench, inputs, out):
         for j in range(cycles):
             k = WARM_CYCLES + j
-            send_inputs(bench, k, counters)
+            send_inputs(bench, k, inputs)
             for name in ("WHEEL_SPEEDS", "DRIVER_DEMAND"):
                 codec = DB[name]
-                last = (counters[name] - 1) % 16
+                last = (inputs[name].counter - 1) % COUNTER_MODULO
                 for lag, values in data.draw(st.lists(stale_frames(name), max_size=3)):
-                    payload = codec.encode(values, (last - lag) % 16)
+                    payload = codec.encode(values, (last - lag) % COUNTER_MODULO)
                     bench.send(data_frame(codec.spec.frame_id, payload, k * P))
             app.cycle(k * P)
             out += [m for m in received(bench) if m.arbitration_id == CMD.spec.frame_id]

@@ -3,10 +3,10 @@ copies a node's layout (valid CRC) with a stale counter is rejected."""
 
 import can
 
-from tests.helpers import DB, P, received, send_inputs
+from tests.helpers import DB, P, input_transmitters, received, send_inputs
 from tval_ecu.can import frames
 from tval_ecu.can.dbc import FrameFault
-from tval_ecu.can.e2e import read_counter
+from tval_ecu.can.e2e import COUNTER_MODULO, read_counter
 from tval_ecu.config import default_config, with_particles
 from tval_ecu.core.messages import DriverDemand
 from tval_ecu.runtime.app import EcuApp
@@ -27,12 +27,12 @@ def run(spoof_at, make_spoof, cycles=80):
     bench = can.Bus(interface="virtual", channel="spoof", preserve_timestamps=True)
     try:
         app = EcuApp(DB, CONFIG, ecu, SimulatedClock())
-        counters: dict[str, int] = {}
+        inputs = input_transmitters()
         commands = []
         for k in range(cycles):
-            send_inputs(bench, k, counters)
+            send_inputs(bench, k, inputs)
             if k in spoof_at:
-                bench.send(make_spoof((counters["DRIVER_DEMAND"] - 1) % 16, k))
+                bench.send(make_spoof((inputs["DRIVER_DEMAND"].counter - 1) % COUNTER_MODULO, k))
             app.cycle(k * P)
             commands += [m.data for m in received(bench) if m.arbitration_id == CMD_ID]
         return commands, app.monitor.by_name["DRIVER_DEMAND"]
@@ -56,7 +56,7 @@ def test_wrong_crc_or_counter_never_changes_a_torque():
     spoof_at = set(range(30, 70, 4))
 
     def bad_crc(counter, k):
-        data = bytearray(DEMAND.encode(SPOOF, (counter + 1) % 16))
+        data = bytearray(DEMAND.encode(SPOOF, (counter + 1) % COUNTER_MODULO))
         data[0] ^= 0x5A
         return frame(bytes(data), k)
 
@@ -64,7 +64,7 @@ def test_wrong_crc_or_counter_never_changes_a_torque():
         return frame(DEMAND.encode(SPOOF, counter), k)
 
     def old_counter(counter, k):  # a valid CRC with a counter from three frames ago
-        return frame(DEMAND.encode(SPOOF, (counter - 3) % 16), k)
+        return frame(DEMAND.encode(SPOOF, (counter - 3) % COUNTER_MODULO), k)
 
     for make in (bad_crc, repeated_counter, old_counter):
         commands, monitor = run(spoof_at, make)

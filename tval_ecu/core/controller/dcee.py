@@ -19,10 +19,8 @@ the body following the driver's requested acceleration, :math:`v(t) = v_k + a_{r
 that is what the reactive front wheel makes it do (it supplies
 :math:`m a_{ref} / 2 - F_r`, eq. aebopt's last lines), so a candidate's rear force moves
 the front wheel's force, not the car. The front wheel keeps its slip speed
-(:math:`\omega_f R - v` held). Until this version the rollouts ran the whole 3-DOF model
-with the front torque held at the last cycle's, which let a candidate's rear force
-accelerate the body; the front wheel was about half of their work
-(``docs/performance.md``).
+(:math:`\omega_f R - v` held): rolling out the whole 3-DOF model with the front torque
+held would let a candidate's rear force accelerate the body (``docs/performance.md``).
 
 The paper nests an expectation over the predicted observations inside the one over the
 belief; for a cost that is a function of the particle alone that inner expectation
@@ -43,11 +41,12 @@ The candidates' rollouts run in float32 (the estimator's own belief stays in flo
 they are only compared with each other and with the belief's peak force, never kept.
 They run in one compiled kernel (:func:`_rollouts_kernel`, with
 :func:`~tval_ecu.core.estimator.model.rear_wheel_step_1` and float32's shorter
-polynomials, :data:`~tval_ecu.jit.F32`). Over seven steps of 1,000 diffuse particles
-at 2, 12 and 30 m/s the predicted rear slip differs from a float64 rollout by 1.6e-7 to
-1.1e-6 (p99; 2.9e-5 at most, at 2 m/s) and the friction by under 6e-6;
+polynomials, :data:`~tval_ecu.jit.F32`);
 ``tests/tval_ecu/core/controller/test_controller.py`` checks that the choice and the
-predicted variance are those of float64 rollouts.
+predicted variance are those of float64 rollouts. The kernels read the subsample's rows
+through the row indices of :class:`~tval_ecu.core.estimator.belief.Row`
+(:data:`ROLLOUT_ROWS`) and take their constants and outputs as tuples
+(:data:`RolloutPlan`, :data:`Rollouts`).
 
 Two choices the paper leaves open, measured in ``docs/controller.md``:
 
@@ -60,33 +59,59 @@ Two choices the paper leaves open, measured in ``docs/controller.md``:
   shorter than the cycle), the rest in ``[dcee].horizon_steps`` long ones. A wheel
   driven past its peak spins up at a slip rate :math:`\dot\kappa \approx R\,\Delta
   T/(I_w v)` that falls with speed: at 30 m/s its slip grows by about 0.01 per cycle for
-  100 N m of excess torque, so a one-cycle cost rewards torques far beyond the peak (on
-  the bench the DCEE torque settled at 1.5 times the wet road's peak torque at 30 m/s),
+  100 N m of excess torque, so a one-cycle cost rewards torques far beyond the peak,
   while a long horizon at low speed, where a spin shows within a cycle, makes the choice
-  timid (on the bench it stopped short of the peak and left D 12 % high). A horizon
-  proportional to speed makes a given excess torque show as the same slip at every
-  speed.
+  timid (it stops short of the peak and leaves D too high). A horizon proportional to
+  speed makes a given excess torque show as the same slip at every speed.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
 
 from tval_ecu import jit
+from tval_ecu.core.controller.tuning import TvalTuning
+from tval_ecu.core.estimator.belief import Belief, Row
 from tval_ecu.core.estimator.model import LongitudinalModel, StepConstants, rear_wheel_step_1
 from tval_ecu.core.estimator.smc import LOG_WEIGHT_FLOOR, dot
 from tval_ecu.core.tyre import mu_and_slope_1
 
 FloatArray = npt.NDArray[np.float64]
+RealArray = npt.NDArray[np.floating[Any]]
 
-_D_ROW = 5
 #: Cost term, in units of the peak force D Fz_r, of a rollout that is not finite.
 _BLOWUP_COST = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class DceeInput:
+    """What one DCEE choice needs besides the belief, the tuning and the model."""
+
+    rear_prev_nm: float
+    """u_{k-1,d}: the DCEE wheel torque chosen last cycle (N m)."""
+    body_accel_m_s2: float
+    """The body's acceleration over the prediction: the driver's request, which the
+    reactive front wheel completes (module docstring); not finite counts as 0."""
+    fz_rear_n: float
+    """Normal load per rear wheel, held over the prediction (N)."""
+    horizon_s: float
+    """Prediction horizon of the cost (s)."""
+    period_s: float
+    """ECU cycle (s), predicted in ``[dcee].substeps`` fine steps; the rest of the
+    horizon in ``[dcee].horizon_steps`` long ones."""
+    torque_limits_nm: tuple[float, float]
+    """(min, max) wheel torque of the motor (N m); candidates are clipped into it."""
+    max_step_nm: float
+    """Largest change of the wheel torque in one cycle (the motor's rate limit, N m)."""
+    wheel_variance_rad2_s2: float
+    """Noise variance of one wheel-speed measurement; each axle's two wheels are
+    observed, so its mean has half of it."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,23 +134,59 @@ class DceeResult:
     """S^2_{k+1|k}: its variance after the predicted observation (N^2)."""
 
 
+# The kernels' tuple arguments: plain tuples, each in the order written here (numba's
+# dispatcher types a plain tuple in compiled code, a NamedTuple in Python, which costs
+# tens of microseconds a call).
+
+RolloutRows = tuple[int, int, int, int, int, int, int]
+"""Where the rollouts find what they read in the subsample's rows (:data:`ROLLOUT_ROWS`):
+``(speed, omega_front, omega_rear, B, C, D, E)``."""
+
+#: The belief's rows (:class:`Row`) that the rollouts read, as :data:`RolloutRows`.
+ROLLOUT_ROWS: RolloutRows = (
+    int(Row.SPEED), int(Row.OMEGA_FRONT), int(Row.OMEGA_REAR),
+    int(Row.B), int(Row.C), int(Row.D), int(Row.E),
+)  # fmt: skip
+
+RolloutPlan = tuple[float, float, float, int, float, int, float]
+"""How the rollouts are stepped and loaded (:func:`rollout_plan`; the floats in the
+rollouts' type): ``(accel, fz_r, h_fine, fine_steps, h_long, long_steps, blowup)``, the
+body's prescribed acceleration (m/s^2), the normal load per rear wheel (N), the fine
+steps of the first cycle and the long steps of the rest of the horizon (s, count), and
+the cost, in units of :math:`|D| F_{z,r}`, of a rollout that is not finite."""
+
+Rollouts = tuple[RealArray, RealArray, RealArray, RealArray, RealArray]
+"""The rollouts at the horizon (:func:`empty_rollouts`): ``(wheel_rear, speed,
+wheel_front, force, err)``, the rear wheel speed per candidate (K M,), the body and front
+wheel speeds (M,; the same for every candidate), the rear tyre force per wheel and the
+cost term :math:`|F_r - D F_{z,r}|` (K M,); candidate j's entry of particle i is at
+:math:`j M + i`."""
+
+
+def empty_rollouts(n_cand: int, m: int, dtype: type[np.floating[Any]]) -> Rollouts:
+    """Uninitialised rollouts of ``n_cand`` candidates on ``m`` particles."""
+    km = n_cand * m
+    return (
+        np.empty(km, dtype=dtype), np.empty(m, dtype=dtype), np.empty(m, dtype=dtype),
+        np.empty(km, dtype=dtype), np.empty(km, dtype=dtype),
+    )  # fmt: skip
+
+
 def subsample(
-    particles: FloatArray,
-    weights: FloatArray,
-    size: int,
-    dtype: type[np.floating[Any]] = np.float64,
-) -> tuple[npt.NDArray[np.floating[Any]], FloatArray, FloatArray]:
+    belief: Belief, size: int, dtype: type[np.floating[Any]] = np.float64
+) -> tuple[RealArray, FloatArray, FloatArray]:
     """Every ``N // size``-th particle: its columns, its D and its weight, renormalised.
 
-    Returns the (7, M) columns in ``dtype`` (C-contiguous), their D row in float64 and
-    their weights (uniform if they are all zero or not finite).
+    Returns the (7, M) columns in ``dtype`` (C-contiguous, rows :class:`Row`), their D
+    in float64 and their weights (uniform if they are all zero or not finite).
     """
+    particles = belief.particles
     n = particles.shape[1]
     stride = _stride(n, size)
     m = len(range(0, n, stride))
     sub = np.empty((particles.shape[0], m), dtype=dtype)
     d, w = np.empty(m), np.empty(m)
-    _strided_columns(particles, weights, stride, sub, d, w)
+    _strided_columns(particles, belief.d, belief.weights, stride, sub, d, w)
     total = float(w.sum())
     if total > 0.0 and np.isfinite(total):
         w /= total
@@ -142,130 +203,109 @@ def _stride(n: int, size: int) -> int:
 @jit.kernel
 def _strided_columns(
     particles: FloatArray,
+    d_row: FloatArray,
     weights: FloatArray,
     stride: int,
-    sub: npt.NDArray[np.floating[Any]],
+    sub: RealArray,
     d: FloatArray,
     w: FloatArray,
 ) -> None:
     # Column i of the subsample is particle i * stride (cast to sub's type, rounded to
-    # nearest as numpy's astype does), with its D (row 5) and its weight.
+    # nearest as numpy's astype does), with its D (from the belief's D row) and weight.
     for i in range(w.shape[0]):
         j = i * stride
         for r in range(particles.shape[0]):
             sub[r, i] = particles[r, j]
-        d[i] = particles[_D_ROW, j]
+        d[i] = d_row[j]
         w[i] = weights[j]
 
 
+def candidates_nm(inputs: DceeInput, increments_nm: tuple[float, ...]) -> FloatArray:
+    r"""The candidate torques :math:`u_{k-1,d} + \tau`, clipped to the motor's limits and rate."""
+    prev = inputs.rear_prev_nm
+    lo, hi = inputs.torque_limits_nm
+    step_lo, step_hi = prev - inputs.max_step_nm, prev + inputs.max_step_nm
+    low, high = max(lo, step_lo), min(hi, step_hi)
+    return np.array([min(max(prev + inc, low), high) for inc in increments_nm])
+
+
+def rollout_plan(
+    inputs: DceeInput, tuning: TvalTuning, real: type[np.floating[Any]]
+) -> RolloutPlan:
+    """How the rollouts step over the horizon, in the rollouts' type ``real``.
+
+    The first cycle in ``dcee_substeps`` fine sub-steps, the rest of the horizon in
+    ``horizon_steps`` long, linearly implicit steps (stable, and exact at the wheel's
+    equilibrium); a request that is not finite counts as no acceleration.
+    """
+    # Typed as float for the kernel's annotations; the values are numpy scalars of `real`.
+    f = cast(Callable[[float], float], real)
+    accel = inputs.body_accel_m_s2
+    rest = inputs.horizon_s - inputs.period_s
+    long_steps = tuning.horizon_steps if rest > 0.0 and tuning.horizon_steps > 0 else 0
+    return (
+        f(accel if math.isfinite(accel) else 0.0),
+        f(inputs.fz_rear_n),
+        f(inputs.period_s / tuning.dcee_substeps),
+        tuning.dcee_substeps,
+        f(rest / tuning.horizon_steps) if long_steps else f(0.0),
+        long_steps,
+        f(_BLOWUP_COST),
+    )
+
+
 def dcee_action(
-    particles: FloatArray,
-    weights: FloatArray,
+    belief: Belief,
+    inputs: DceeInput,
+    tuning: TvalTuning,
     model: LongitudinalModel,
-    rear_prev_nm: float,
-    body_accel_m_s2: float,
-    fz_rear_n: float,
-    horizon_s: float,
-    period_s: float,
-    increments_nm: tuple[float, ...],
-    torque_limits_nm: tuple[float, float],
-    max_step_nm: float,
-    wheel_variance_rad2_s2: float,
-    n_sub: int,
-    substeps: int,
-    horizon_steps: int,
     rollout_dtype: type[np.floating[Any]] = np.float32,
 ) -> DceeResult:
-    """Choose the rear torque increment (module docstring).
+    """Choose the rear torque increment (module docstring, eq. aebopt).
 
     Parameters
     ----------
-    particles, weights
-        The belief after this cycle's update: (7, N) particles and normalised weights.
+    belief
+        The belief after this cycle's update.
+    inputs
+        This cycle's torques, load, horizon and limits (:class:`DceeInput`).
+    tuning
+        The action set ``increments_nm`` (the first of several equal-cost candidates
+        wins, so the set is ordered by preference, 0 first), the subsample size
+        ``dcee_particles`` and the steps ``dcee_substeps`` and ``horizon_steps``.
     model
         The estimator's model (its vehicle constants for the rollouts).
-    rear_prev_nm
-        u_{k-1,d}: the DCEE wheel torque chosen last cycle (N m).
-    body_accel_m_s2
-        The body's acceleration over the prediction: the driver's request, which the
-        reactive front wheel completes (module docstring); not finite counts as 0.
-    fz_rear_n
-        Normal load per rear wheel, held over the prediction (N).
-    horizon_s
-        Prediction horizon of the cost (s).
-    period_s
-        ECU cycle (s), predicted in ``substeps`` fine steps; the rest of the horizon
-        in ``horizon_steps`` long ones.
-    increments_nm
-        The action set T; the first of several equal-cost candidates wins, so the set
-        is ordered by preference (0 first).
-    torque_limits_nm
-        (min, max) wheel torque of the motor (N m); candidates are clipped into it.
-    max_step_nm
-        Largest change of the wheel torque in one cycle (the motor's rate limit).
-    wheel_variance_rad2_s2
-        Noise variance of one wheel-speed measurement; each axle's two wheels are
-        observed, so its mean has half of it.
-    n_sub
-        Subsample size.
-    substeps, horizon_steps
-        Model steps in the first cycle, and in the rest of the horizon.
     rollout_dtype
         Floating-point type of the candidates' rollouts (module docstring).
     """
     # The rollouts in float32 (module docstring): the candidates are compared, not kept.
     real = np.dtype(rollout_dtype).type
-    sub, d, w = subsample(particles, weights, n_sub, real)
-    m = sub.shape[1]
-    lo, hi = torque_limits_nm
-    step_lo, step_hi = rear_prev_nm - max_step_nm, rear_prev_nm + max_step_nm
-    low, high = max(lo, step_lo), min(hi, step_hi)
-    cands = np.array([min(max(rear_prev_nm + inc, low), high) for inc in increments_nm])
-    k = cands.size
-    # The first cycle in fine sub-steps, the rest of the horizon in a few long, linearly
-    # implicit steps (stable, and exact at the wheel's equilibrium).
-    rest = horizon_s - period_s
-    long_steps = horizon_steps if rest > 0.0 and horizon_steps > 0 else 0
+    sub, d, w = subsample(belief, tuning.dcee_particles, real)
+    cands = candidates_nm(inputs, tuning.increments_nm)
     # The rear wheel per candidate; the body and the front wheel do not depend on it.
-    wheel_r = np.empty(k * m, dtype=real)
-    speed_h, wheel_f = np.empty(m, dtype=real), np.empty(m, dtype=real)
-    force, err = np.empty(k * m, dtype=real), np.empty(k * m, dtype=real)
+    rollouts = empty_rollouts(cands.size, sub.shape[1], real)
     _rollouts_kernel(
         sub,
+        ROLLOUT_ROWS,
         cands.astype(real),
-        real(body_accel_m_s2 if math.isfinite(body_accel_m_s2) else 0.0),
-        real(fz_rear_n),
-        real(period_s / substeps),
-        substeps,
-        real(rest / horizon_steps) if long_steps else real(0.0),
-        long_steps,
-        real(_BLOWUP_COST),
+        rollout_plan(inputs, tuning, real),
         model.step_constants(np.dtype(real)),
         jit.real_of(np.dtype(real)),
-        wheel_r,
-        speed_h,
-        wheel_f,
-        force,
-        err,
+        rollouts,
     )
-    costs = np.empty(k)
+    costs = np.empty(cands.size)
     summary = np.empty(4)
-    best = int(
-        _choose_kernel(
-            wheel_r, speed_h, wheel_f, force, err, w, d, float(fz_rear_n),
-            0.5 * wheel_variance_rad2_s2, costs, summary,
-        )
-    )  # fmt: skip
+    r_axle = 0.5 * inputs.wheel_variance_rad2_s2
+    best = int(_choose_kernel(rollouts, w, d, float(inputs.fz_rear_n), r_axle, costs, summary))
     rear_force, speed, s2_now, s2_pred = summary
+    stride = _stride(belief.particles.shape[1], tuning.dcee_particles)
     return DceeResult(
         rear_torque_nm=float(cands[best]),
-        increment_nm=float(cands[best] - rear_prev_nm),
+        increment_nm=float(cands[best] - inputs.rear_prev_nm),
         costs_n=costs,
         rear_force_n=float(rear_force),
         speed_m_s=(
-            float(speed)
-            if math.isfinite(speed)
-            else dot(w, particles[0, :: _stride(particles.shape[1], n_sub)])
+            float(speed) if math.isfinite(speed) else dot(w, belief.row(Row.SPEED)[::stride])
         ),
         s2_now_n2=float(s2_now),
         s2_pred_n2=float(s2_pred),
@@ -274,11 +314,7 @@ def dcee_action(
 
 @jit.kernel
 def _choose_kernel(
-    wheel_r: FloatArray,
-    speed_h: FloatArray,
-    wheel_f: FloatArray,
-    force: FloatArray,
-    err: FloatArray,
+    rollouts: Rollouts,
     w: FloatArray,
     d: FloatArray,
     fz_r: float,
@@ -295,6 +331,7 @@ def _choose_kernel(
     axles' wheel speeds at their expected value, noise ``r_axle`` each; where that is
     not finite, the belief itself).
     """
+    wheel_r, speed_h, wheel_f, force, err = rollouts
     m = w.shape[0]
     best = 0
     for j in range(costs.shape[0]):
@@ -360,22 +397,13 @@ def _weighted_var(values: FloatArray, weights: FloatArray, scale: float) -> floa
 
 @jit.kernel
 def _rollouts_kernel(
-    sub: npt.NDArray[np.floating[Any]],
-    rear_nm: FloatArray,
-    accel: float,
-    fz_r: float,
-    h_fine: float,
-    fine_steps: int,
-    h_long: float,
-    long_steps: int,
-    blowup: float,
+    sub: RealArray,
+    rows: RolloutRows,
+    rear_nm: RealArray,
+    plan: RolloutPlan,
     k: StepConstants,
     c: jit.Real,
-    wheel_r: FloatArray,
-    speed_h: FloatArray,
-    wheel_f: FloatArray,
-    force: FloatArray,
-    err: FloatArray,
+    out: Rollouts,
 ) -> None:
     r"""Every candidate's rollout of the subsample, and its rear force and cost term.
 
@@ -383,18 +411,23 @@ def _rollouts_kernel(
     read from ``sub``, not copied). The body follows the prescribed acceleration
     ``accel``, :math:`v(t) = v_0 + a t`, and the front wheel keeps its slip speed,
     :math:`\omega_f(t) = \omega_{f,0} + a t / R`, the same for every candidate: at the
-    horizon they are ``speed_h[i]`` and ``wheel_f[i]``. The rear wheel takes ``fine_steps``
-    steps of ``h_fine`` and ``long_steps`` of ``h_long``
+    horizon they are ``speed_h[i]`` and ``wheel_f[i]``. The rear wheel takes
+    ``fine_steps`` steps of ``h_fine`` and ``long_steps`` of ``h_long``
     (:func:`~tval_ecu.core.estimator.model.rear_wheel_step_1`). At the horizon: the rear
     force per wheel :math:`F_r = \mu(\kappa_r) F_{z,r}` and the cost term
-    :math:`|F_r - D F_{z,r}|`, or ``blowup`` :math:`|D| F_{z,r}` where the rollout is not
-    finite (a candidate that blows up is not preferred).
+    :math:`|F_r - D F_{z,r}|`, or ``blowup`` :math:`|D| F_{z,r}` where the rollout is
+    not finite (a candidate that blows up is not preferred). ``sub`` is the (7, M)
+    subsample, its rows found through ``rows``; ``rows``, ``plan`` and ``out`` are
+    :data:`RolloutRows`, :data:`RolloutPlan` and :data:`Rollouts`.
     """
+    i_v, i_wf, i_wr, i_b, i_c, i_d, i_e = rows
+    accel, fz_r, h_fine, fine_steps, h_long, long_steps, blowup = plan
+    wheel_r, speed_h, wheel_f, force, err = out
     m = sub.shape[1]
     n_cand = rear_nm.shape[0]
     for j in range(n_cand):
         for i in range(m):
-            wheel_r[j * m + i] = sub[2, i]
+            wheel_r[j * m + i] = sub[i_wr, i]
     t = c.zero
     for s in range(fine_steps + long_steps):
         h = h_fine if s < fine_steps else h_long
@@ -404,19 +437,19 @@ def _rollouts_kernel(
             for i in range(m):
                 col = j * m + i
                 wheel_r[col] = rear_wheel_step_1(
-                    sub[0, i] + accel * t, dv, wheel_r[col],
-                    sub[3, i], sub[4, i], sub[5, i], sub[6, i], tr, fz_r, h, k, c,
+                    sub[i_v, i] + accel * t, dv, wheel_r[col],
+                    (sub[i_b, i], sub[i_c, i], sub[i_d, i], sub[i_e, i]), (tr, fz_r, h), k, c,
                 )  # fmt: skip
         t = t + h
     for i in range(m):
-        speed_h[i] = sub[0, i] + accel * t
-        wheel_f[i] = sub[1, i] + accel * t / k.radius_m
+        speed_h[i] = sub[i_v, i] + accel * t
+        wheel_f[i] = sub[i_wf, i] + accel * t / k.radius_m
     for j in range(n_cand):
         for i in range(m):
             col = j * m + i
-            v, wr, D = speed_h[i], wheel_r[col], sub[5, i]
+            v, wr, D = speed_h[i], wheel_r[col], sub[i_d, i]
             kappa = (wr * k.radius_m - v) / max(abs(v), k.slip_floor_m_s)
-            f = mu_and_slope_1(kappa, sub[3, i], sub[4, i], D, sub[6, i], c)[0] * fz_r
-            e = abs(f - D * fz_r)
+            f = mu_and_slope_1(kappa, sub[i_b, i], sub[i_c, i], D, sub[i_e, i], c)[0] * fz_r
+            ef = abs(f - D * fz_r)
             force[col] = f
-            err[col] = e if math.isfinite(e) else abs(D) * fz_r * blowup
+            err[col] = ef if math.isfinite(ef) else abs(D) * fz_r * blowup

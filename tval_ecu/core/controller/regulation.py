@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import math
 
-from tval_ecu.vehicle import GRAVITY_M_S2
+from tval_ecu.core.vehicle import GRAVITY_M_S2
 
 
 def energy_switch(on: bool, s2_now: float, s2_pred: float, k_s1: float, k_s2: float) -> bool:

@@ -1,21 +1,14 @@
-"""Tuning of the TVAL controller: one TOML data file, checked on load.
+"""Tuning of the TVAL controller: :class:`TvalTuning`, range-checked when it is built.
 
-The file has the tables ``dcee``, ``energy``, ``blend``, ``stability`` and ``limits``
-(see ``tval_ecu/data/tval_tuning.toml``). Every key is required, unknown tables or keys
-are refused, and every value is range-checked; an error names the key and the allowed
-range.
+The values come from a TOML data file (``tval_ecu/data/tval_tuning.toml``) that
+:mod:`tval_ecu.tuning_file` reads, outside the core; an error names the file's key
+(``[table].key``) and the allowed range.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass
-from importlib import resources
-from pathlib import Path
-from typing import Any
-
-from tval_ecu.tomlfile import read_toml
 
 
 class TuningError(ValueError):
@@ -102,85 +95,3 @@ def _check_in(where: str, key: str, value: float, lo: float, hi: float) -> None:
     """Raise :class:`TuningError` naming ``key`` unless ``lo <= value <= hi``."""
     if not (math.isfinite(value) and lo <= value <= hi):
         raise TuningError(f"{where}: {key} = {value} must be in [{lo:g}, {hi:g}]")
-
-
-# (table, key in the file, field name, kind)
-_LAYOUT: tuple[tuple[str, str, str, str], ...] = (
-    ("dcee", "increments_nm", "increments_nm", "list"),
-    ("dcee", "particles", "dcee_particles", "int"),
-    ("dcee", "substeps", "dcee_substeps", "int"),
-    ("dcee", "horizon_s_per_m_s", "horizon_s_per_m_s", "float"),
-    ("dcee", "horizon_max_s", "horizon_max_s", "float"),
-    ("dcee", "horizon_steps", "horizon_steps", "int"),
-    ("energy", "k_s1", "k_s1", "float"),
-    ("energy", "k_s2", "k_s2", "float"),
-    ("energy", "release_s", "release_s", "float"),
-    ("energy", "settle_window_s", "settle_window_s", "float"),
-    ("energy", "settle_tol", "settle_tol", "float"),
-    ("energy", "max_dwell_s", "max_dwell_s", "float"),
-    ("blend", "delta_p_s", "delta_p_s", "float"),
-    ("stability", "n", "pacejka_n", "float"),
-    ("stability", "c1", "c1_per_rad", "float"),
-    ("stability", "c2", "c2", "float"),
-    ("stability", "fz0_n", "fz0_n", "float"),
-    ("limits", "max_force_error_n", "max_force_error_n", "float"),
-    ("limits", "max_rear_slip", "max_rear_slip", "float"),
-    ("limits", "min_speed_m_s", "min_speed_m_s", "float"),
-    ("limits", "front_anticipation", "front_anticipation", "float"),
-)
-
-
-def _number(value: object, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise TuningError(f"{where} = {value!r} must be a number")
-    if not math.isfinite(value):
-        raise TuningError(f"{where} = {value!r} must be finite")
-    return float(value)
-
-
-def parse_tuning(data: Mapping[str, Any], where: str = "tuning") -> TvalTuning:
-    """Build :class:`TvalTuning` from the parsed tables of a tuning file."""
-    tables = {t for t, _, _, _ in _LAYOUT}
-    for key in data:
-        if key not in tables:
-            raise TuningError(f"{where}: unknown table {key!r}; allowed: {sorted(tables)}")
-    values: dict[str, Any] = {}
-    for table in sorted(tables):
-        section = data.get(table)
-        if not isinstance(section, Mapping):
-            raise TuningError(f"{where}: table [{table}] is missing")
-        keys = [k for t, k, _, _ in _LAYOUT if t == table]
-        for key in section:
-            if key not in keys:
-                raise TuningError(f"{where}: unknown key [{table}].{key}; allowed: {keys}")
-    for table, key, name, kind in _LAYOUT:
-        section = data[table]
-        label = f"{where}: [{table}].{key}"
-        if key not in section:
-            raise TuningError(f"{label} is missing")
-        value = section[key]
-        if kind == "int":
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise TuningError(f"{label} = {value!r} must be an integer")
-            values[name] = value
-        elif kind == "list":
-            if not isinstance(value, list):
-                raise TuningError(f"{label} = {value!r} must be a list of numbers")
-            values[name] = tuple(_number(x, label) for x in value)
-        else:
-            values[name] = _number(value, label)
-    try:
-        return TvalTuning(**values)
-    except TuningError as exc:
-        raise TuningError(str(exc).replace("tuning:", f"{where}:", 1)) from exc
-
-
-def default_tuning_path() -> Path:
-    """Path of the built-in tuning file."""
-    return Path(str(resources.files("tval_ecu") / "data" / "tval_tuning.toml"))
-
-
-def load_tuning(path: str | Path | None = None) -> TvalTuning:
-    """Load and check a tuning file (the built-in one when ``path`` is None)."""
-    file = Path(path) if path is not None else default_tuning_path()
-    return parse_tuning(read_toml(file, TuningError, "tuning file"), where=str(file))

@@ -53,7 +53,9 @@ around the latest measurements. Every such event is counted and reported.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from typing import Any, NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -158,7 +160,7 @@ class Estimate:
     rejected_measurements: int
 
 
-@dataclass(slots=True)
+@dataclass(frozen=True, slots=True)
 class FilterCounters:
     """Events since start."""
 
@@ -171,8 +173,63 @@ class FilterCounters:
     mh_proposed: int = 0
 
 
+@dataclass(frozen=True, slots=True)
+class FilterState:
+    """The filter between two cycles, as a value.
+
+    :meth:`ParticleFilter.step` takes one and returns the next without writing into it:
+    each step works on its own copy of the cloud and its weights and returns new arrays
+    (``theta0`` is never written, so the states share it). The generator's state is
+    kept as numpy's bit-generator state dictionary.
+    """
+
+    particles: FloatArray
+    """The (7, N) cloud (rows :class:`~.belief.Row`); (7, 0) before initialisation."""
+    log_weights: FloatArray
+    weights: FloatArray
+    """The normalised weights after the last step."""
+    theta0: FloatArray
+    """The parameters' initial draws (4, N): what a reset returns to."""
+    rng_state: Mapping[str, Any]
+    """The filter's own generator, as ``np.random.BitGenerator.state``."""
+    counters: FilterCounters = FilterCounters()
+    initialised: bool = False
+    pending: _PendingMove | None = None
+    """The previous step's move of its resampled cloud (module docstring, step 4)."""
+    rain_state: str | None = None
+    """The rain/light sensor's surface state at the last step that had one."""
+    accel_m_s2: float = 0.0
+    """The estimated acceleration of the last step (its loads are this step's)."""
+    gated_steps: int = 0
+    """Steps in a row in which every fresh measurement was gated out."""
+
+    @classmethod
+    def unstarted(cls, rng: np.random.Generator) -> FilterState:
+        """The state before :meth:`ParticleFilter.initialise`, with the filter's generator.
+
+        ``rng`` is not advanced: its state is copied.
+        """
+        empty = np.empty((N_DIMS, 0))
+        return cls(empty, np.empty(0), np.empty(0), empty[PARAM_ROWS], rng.bit_generator.state)
+
+
+@dataclass(slots=True)
+class _Cloud:
+    """One step's working copy of the cloud (written in place within the step only)."""
+
+    x: FloatArray
+    log_weights: FloatArray
+    weights: FloatArray
+    """The previous step's normalised weights until the update (uniform after a reset)."""
+
+
 class ParticleFilter:
-    """The filter (module docstring). Arrays are updated in place, for speed.
+    """The filter's computation (module docstring) for one model and one set of settings.
+
+    It keeps nothing between calls: the state is the :class:`FilterState` value that
+    :meth:`initialise` and :meth:`step` take and return. (Its one mutable member is a
+    scratch generator per bit-generator kind, set from the state's ``rng_state`` at the
+    start of a call and read back at its end, so that no generator is built per cycle.)
 
     Parameters
     ----------
@@ -180,106 +237,90 @@ class ParticleFilter:
         Prediction model (vehicle data).
     params
         Filter settings.
-    rng
-        The filter's own seeded generator; every draw comes from it.
     """
 
-    def __init__(
-        self, model: LongitudinalModel, params: EstimatorParams, rng: np.random.Generator
-    ) -> None:
+    def __init__(self, model: LongitudinalModel, params: EstimatorParams) -> None:
         self.model = model
         self.params = params
-        self.rng = rng
-        n = params.n_particles
-        self.particles = np.empty((N_DIMS, n))
-        self.log_weights = np.zeros(n)
-        self.theta0 = np.empty((4, n))
-        self.initialised = False
-        self._weights = np.full(n, 1.0 / n)
-        self._pred = PredictOutput(np.empty(n), np.empty(n), np.empty(n))
-        self._pending: _PendingMove | None = None
-        self._scratch = np.empty((N_DIMS, n))
-        self._accepted = np.empty(n, dtype=np.bool_)
-        # float32 draws (tval_ecu.core.noise): normals for the process noise and the
-        # kernel's jitter, exponentials for the Metropolis-Hastings test.
-        self._normals = np.empty((N_DIMS, n), dtype=np.float32)
-        self._exponentials = np.empty(n, dtype=np.float32)
+        self.bandwidth = kernel_bandwidth(params.n_particles, N_DIMS)
         self._process_sd = np.array(
             [params.process_sd_v_m_s, params.process_sd_omega_rad_s, params.process_sd_omega_rad_s]
         )
         self._shrink_rows = np.zeros(N_DIMS)
-        self.counters = FilterCounters()
-        self.bandwidth = kernel_bandwidth(n, N_DIMS)
         self._shrink_rows[PARAM_ROWS] = 1.0 - math.sqrt(1.0 - self.bandwidth * self.bandwidth)
         self._floor_sd = 1e-3 * (_BOX[:, 1] - _BOX[:, 0])
-        self._rain_state: str | None = None
-        self._accel_m_s2 = 0.0
-        self._gated_steps = 0
+        self._scratch_rngs: dict[str, np.random.Generator] = {}
 
-    @property
-    def weights(self) -> FloatArray:
-        """Normalised weights of the particles after the last step (shared, not a copy)."""
-        return self._weights
+    def _generator(self, rng_state: Mapping[str, Any]) -> np.random.Generator:
+        """The scratch generator of this state's kind, set to the state's position."""
+        kind = str(rng_state["bit_generator"])
+        rng = self._scratch_rngs.get(kind)
+        if rng is None:
+            rng = np.random.Generator(getattr(np.random, kind)(0))
+            self._scratch_rngs[kind] = rng
+        rng.bit_generator.state = rng_state
+        return rng
+
+    def _uniform(self) -> FloatArray:
+        n = self.params.n_particles
+        return np.full(n, 1.0 / n)
 
     # -- initialisation -----------------------------------------------------------------
 
-    def initialise(self, meas: Measurements) -> None:
+    def initialise(self, state: FilterState, meas: Measurements) -> FilterState:
         """Draw the initial cloud: parameters and states from the prior box (Table init).
 
         A state whose measurement lies outside the box's state range (the ECU started
         while the car was already moving faster) is drawn around the measurement instead.
         """
         n = self.params.n_particles
+        rng = self._generator(state.rng_state)
         lo, hi = _BOX[:, 0:1], _BOX[:, 1:2]
-        self.particles[:] = lo + (hi - lo) * self.rng.random((N_DIMS, n))
-        self.theta0[:] = self.particles[PARAM_ROWS]
-        self._states_from(meas, only_outside_box=True)
-        self._reset_weights()
-        self.initialised = True
-        self._gated_steps = 0
-        self._pending = None
+        x = lo + (hi - lo) * rng.random((N_DIMS, n))
+        theta0 = x[PARAM_ROWS].copy()
+        self._states_from(x, meas, rng, only_outside_box=True)
+        return replace(
+            state,
+            particles=x,
+            log_weights=np.zeros(n),
+            weights=self._uniform(),
+            theta0=theta0,
+            rng_state=rng.bit_generator.state,
+            initialised=True,
+            pending=None,
+            gated_steps=0,
+        )
 
-    def _states_from(self, meas: Measurements, only_outside_box: bool) -> None:
+    def _states_from(
+        self, x: FloatArray, meas: Measurements, rng: np.random.Generator, only_outside_box: bool
+    ) -> None:
+        """Draw the state rows of ``x`` around the measurements, in place."""
         n = self.params.n_particles
         p = self.params
-        values: list[tuple[int, float, float]] = []
+        values: list[tuple[Row, float, float]] = []
         if meas.speed_m_s is not None and math.isfinite(meas.speed_m_s):
-            values.append((0, meas.speed_m_s, p.gnss_variance_m2_s2))
+            values.append((Row.SPEED, meas.speed_m_s, p.gnss_variance_m2_s2))
         if meas.wheel_speeds_rad_s is not None:
             w = meas.wheel_speeds_rad_s
-            for row, pair in ((1, w[0:2]), (2, w[2:4])):
-                good = [x for x in pair if math.isfinite(x)]
+            for row, pair in ((Row.OMEGA_FRONT, w[0:2]), (Row.OMEGA_REAR, w[2:4])):
+                good = [v for v in pair if math.isfinite(v)]
                 if good:
                     values.append((row, sum(good) / len(good), p.wheel_speed_variance_rad2_s2))
         for row, y, var in values:
             lo, hi = _BOX[row]
             if only_outside_box and lo <= y <= hi:
                 continue
-            self.particles[row] = y + math.sqrt(var) * self.rng.standard_normal(n)
+            x[row] = y + math.sqrt(var) * rng.standard_normal(n)
 
-    def reinitialise(self, meas: Measurements) -> None:
-        """Parameters back to their initial draws, states around the measurements."""
-        self.particles[PARAM_ROWS] = self.theta0
-        self._states_from(meas, only_outside_box=False)
-        self._reset_weights()
-        self._gated_steps = 0
-        self._pending = None  # the cloud it was for is gone
-        self.counters.reinits += 1
-
-    def _reset_weights(self) -> None:
-        self.log_weights[:] = 0.0
-        self._weights[:] = 1.0 / self.params.n_particles
-
-    def retrogressive_reset(self) -> None:
+    def _reset(self, cloud: _Cloud, theta0: FloatArray) -> None:
         r"""Paper Algorithm retro: :math:`\Theta^i \gets \Theta^i_0`, :math:`w^i \gets w^i_0`."""
-        self.particles[PARAM_ROWS] = self.theta0
-        self._reset_weights()
-        self._pending = None  # the cloud it was for is gone
-        self.counters.retro_resets += 1
+        cloud.x[PARAM_ROWS] = theta0
+        cloud.log_weights[:] = 0.0
+        cloud.weights = self._uniform()
 
     # -- one cycle ----------------------------------------------------------------------
 
-    def _gate(self, meas: Measurements, weights: FloatArray) -> tuple[list[_Item], int]:
+    def _gate(self, meas: Measurements, cloud: _Cloud) -> tuple[list[_Item], int]:
         r"""The fresh measurements that pass the gate, and how many did not.
 
         A measurement is gated out when it is not finite or lies more than
@@ -289,13 +330,14 @@ class ParticleFilter:
         p = self.params
         items: list[_Item] = []
         if meas.speed_m_s is not None:
-            items.append((0, meas.speed_m_s, p.gnss_variance_m2_s2))
+            items.append((Row.SPEED, meas.speed_m_s, p.gnss_variance_m2_s2))
         if meas.wheel_speeds_rad_s is not None:
             for i, y in enumerate(meas.wheel_speeds_rad_s):
-                items.append((1 if i < 2 else 2, y, p.wheel_speed_variance_rad2_s2))
+                row = Row.OMEGA_FRONT if i < 2 else Row.OMEGA_REAR
+                items.append((row, y, p.wheel_speed_variance_rad2_s2))
         if not items:
             return [], 0
-        mean, var = weighted_mean_var(self.particles[STATE_ROWS], weights)
+        mean, var = weighted_mean_var(cloud.x[STATE_ROWS], cloud.weights)
         used = [
             (row, y, r)
             for row, y, r in items
@@ -303,31 +345,29 @@ class ParticleFilter:
         ]
         return used, len(items) - len(used)
 
-    def _apply_pending_move(self) -> None:
-        """The previous step's move of its resampled cloud (module docstring, step 4)."""
-        pending = self._pending
-        assert pending is not None
-        self._pending = None
-        move(
-            self.particles, pending.log_target, pending.target, _MOVE_LOW, _MOVE_HIGH,
-            pending.chol, pending.mean, self._shrink_rows, self.rng, self._accepted,
-            self._normals, self._exponentials,
-        )  # fmt: skip
-        self.counters.mh_accepted += int(np.count_nonzero(self._accepted))
-        self.counters.mh_proposed += self.params.n_particles
+    def _move(self, x: FloatArray, pending: _PendingMove, rng: np.random.Generator) -> int:
+        """The previous step's move of its resampled cloud, in place; the accepted count."""
+        accepted = np.empty(x.shape[1], dtype=np.bool_)
+        kernel = MoveKernel(pending.chol, pending.mean, self._shrink_rows)
+        bounds = (_MOVE_LOW, _MOVE_HIGH)
+        move(x, pending.log_target, pending.target, bounds, kernel, rng, accepted)
+        return int(np.count_nonzero(accepted))
 
     def step(
         self,
+        state: FilterState,
         meas: Measurements,
         torque_front_nm: float,
         torque_rear_nm: float,
         dt_s: float,
         rain_state: str | None,
-    ) -> Estimate:
-        """One cycle (module docstring). Call :meth:`initialise` first.
+    ) -> tuple[Estimate, FilterState]:
+        """One cycle (module docstring) from ``state``, which is not written.
 
         Parameters
         ----------
+        state
+            The filter after the previous cycle (:meth:`initialise` first).
         meas
             Measurements fresh this cycle.
         torque_front_nm, torque_rear_nm
@@ -336,96 +376,167 @@ class ParticleFilter:
             Time since the last step (s).
         rain_state
             The rain/light sensor's surface state (None: not available).
+
+        Returns
+        -------
+        estimate, state
+            The estimates of this cycle and the filter's next state.
         """
-        if not self.initialised:
+        if not state.initialised:
             raise RuntimeError("ParticleFilter.step before initialise")
-        p = self.params
-        c = self.counters
-        c.steps += 1
-        if self._pending is not None:
-            self._apply_pending_move()
-        x = self.particles
-        n = p.n_particles
-
-        retro = False
-        if rain_state is not None:
-            if self._rain_state is not None and rain_state != self._rain_state:
-                self.retrogressive_reset()
-                retro = True
-            self._rain_state = rain_state
-
-        # The previous step's normalised weights (uniform after a reset).
-        weights = self._weights
-        fz_f, fz_r = self.model.wheel_loads_n(self._accel_m_s2)
-        pred = self.model.predict(x, torque_front_nm, torque_rear_nm, fz_f, fz_r, dt_s, self._pred)
-        if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
-            eps = standard_normal(self.rng, self._normals[STATE_ROWS])
-            _add_state_noise(x, eps, self._process_sd)
-
-        items, rejected = self._gate(meas, weights)
-        used = len(items)
+        rng = self._generator(state.rng_state)
+        cloud = _Cloud(state.particles.copy(), state.log_weights.copy(), state.weights)
+        accepted = 0 if state.pending is None else self._move(cloud.x, state.pending, rng)
+        retro = rain_state is not None and state.rain_state not in (None, rain_state)
+        if retro:
+            self._reset(cloud, state.theta0)
+        fz_f, fz_r = self.model.wheel_loads_n(state.accel_m_s2)
+        torques = (torque_front_nm, torque_rear_nm)
+        pred = self._predict(cloud.x, torques, (fz_f, fz_r), dt_s, rng)
+        items, rejected = self._gate(meas, cloud)
         target = _quadratic_target(items)
-        ll = log_likelihood(x, *target, _FINITE_LOW, _FINITE_HIGH)  # -inf where not finite
-        c.rejected_measurements += rejected
-        reinit = False
-        if rejected and not used:
-            self._gated_steps += 1
-        elif used:
-            self._gated_steps = 0
-        lost = self._gated_steps >= p.reinit_after_steps
-        if not lost:
-            top = add_log_likelihood(self.log_weights, ll)
-            lost = not math.isfinite(top)  # no particle explains the measurements
-        if lost:
-            self.reinitialise(meas)
-            reinit = True
-            pred = self.model.predict(x.copy(), torque_front_nm, torque_rear_nm, fz_f, fz_r, 0.0)
-            ess = float(n)
-        else:
-            ess = shift_and_normalise(self.log_weights, top, self._weights)
-        weights = self._weights
-        # The friction and acceleration estimates over this cycle's prediction, from the
-        # weights before any resampling.
-        mu_front = dot(pred.mu_front, weights)
-        mu_rear = dot(pred.mu_rear, weights)
-        self._accel_m_s2 = dot(pred.accel_m_s2, weights)
-        # The estimates from the weighted cloud, before any resampling (step 5).
-        mean, cov_diag = weighted_mean_var(x, weights)
-        resampled = False
-        if not reinit and ess < p.resample_threshold * n:
-            idx = systematic_resample(weights, self.rng)
-            # The resampled cloud becomes the particles; the old array is the next
-            # scratch. Its move waits for the next step (module docstring).
-            gather_columns(x, idx, self._scratch)
-            self.particles, self._scratch = self._scratch, self.particles
-            x = self.particles
-            cov = subsample_cov(x, mean, COV_SAMPLE_SIZE)
-            self._pending = _PendingMove(
-                ll[idx], target, regularization_factor(cov, self._floor_sd, self.bandwidth),
-                mean,
-            )  # fmt: skip
-            self._reset_weights()
-            c.resamples += 1
-            resampled = True
+        ll = log_likelihood(cloud.x, *target, _FINITE_LOW, _FINITE_HIGH)  # -inf: not finite
+        # Steps in a row in which every fresh measurement was gated out.
+        gated = 0 if items else state.gated_steps + (rejected > 0)
+        ess = self._update(cloud, ll, lost=gated >= self.params.reinit_after_steps)
+        lost = ess is None
+        if ess is None:  # lost: re-initialise around the measurements
+            self._reset(cloud, state.theta0)
+            self._states_from(cloud.x, meas, rng, only_outside_box=False)
+            gated = 0
+            pred = self.model.predict(cloud.x.copy(), *torques, fz_f, fz_r, 0.0)
+            ess = float(self.params.n_particles)
+        moments = _Moments.of(cloud, pred, fz_f, fz_r)
+        pending = None if lost else self._resample(cloud, ess, (ll, target), moments, rng)
+        c = state.counters
+        counters = FilterCounters(
+            steps=c.steps + 1,
+            resamples=c.resamples + (pending is not None),
+            reinits=c.reinits + lost,
+            retro_resets=c.retro_resets + retro,
+            rejected_measurements=c.rejected_measurements + rejected,
+            mh_accepted=c.mh_accepted + accepted,
+            mh_proposed=c.mh_proposed + (0 if state.pending is None else cloud.x.shape[1]),
+        )
+        rain = rain_state if rain_state is not None else state.rain_state
+        after = FilterState(
+            cloud.x, cloud.log_weights, cloud.weights, state.theta0, rng.bit_generator.state,
+            counters, True, pending, rain, moments.accel_m_s2, gated,
+        )  # fmt: skip
+        return moments.estimate(cloud, ess, pending is not None, lost, retro, rejected), after
 
-        d_mean, d_var = float(mean[Row.D]), float(cov_diag[Row.D])
+    def _update(self, cloud: _Cloud, ll: FloatArray, lost: bool) -> float | None:
+        r"""The weights' update with this cycle's log-likelihood, in ``cloud``; the ESS.
+
+        :math:`\ell^i \mathrel{+}= \log p(y \mid x^i)`, shifted by the maximum and
+        normalised. None (nothing updated) when the filter has lost the car: ``lost``
+        (every measurement gated out for ``reinit_after_steps`` cycles), or no particle
+        with a finite likelihood.
+        """
+        if lost:
+            return None
+        top = add_log_likelihood(cloud.log_weights, ll)
+        if not math.isfinite(top):
+            return None
+        cloud.weights = np.empty(self.params.n_particles)
+        return shift_and_normalise(cloud.log_weights, top, cloud.weights)
+
+    def _predict(
+        self,
+        x: FloatArray,
+        torques_nm: tuple[float, float],
+        loads_n: tuple[float, float],
+        dt_s: float,
+        rng: np.random.Generator,
+    ) -> PredictOutput:
+        """Prediction (module docstring, step 2) in place, with the states' process noise."""
+        pred = self.model.predict(x, *torques_nm, *loads_n, dt_s)
+        p = self.params
+        if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
+            eps = standard_normal(rng, np.empty((N_STATES, x.shape[1]), dtype=np.float32))
+            _add_state_noise(x, eps, self._process_sd)
+        return pred
+
+    def _resample(
+        self,
+        cloud: _Cloud,
+        ess: float,
+        likelihood: tuple[FloatArray, tuple[FloatArray, FloatArray]],
+        moments: _Moments,
+        rng: np.random.Generator,
+    ) -> _PendingMove | None:
+        """Resampling when :math:`N_{eff} < K_o N` (module docstring, step 4), in ``cloud``.
+
+        ``likelihood`` is this cycle's log-likelihood per particle and its target (the
+        move's). The resampled cloud replaces ``cloud.x`` with uniform weights; its move
+        waits for the next step (returned; None: no resampling).
+        """
+        n = self.params.n_particles
+        if ess >= self.params.resample_threshold * n:
+            return None
+        idx = systematic_resample(cloud.weights, rng)
+        resampled = np.empty_like(cloud.x)
+        gather_columns(cloud.x, idx, resampled)
+        cloud.x = resampled
+        cov = subsample_cov(resampled, moments.mean, COV_SAMPLE_SIZE)
+        chol = regularization_factor(cov, self._floor_sd, self.bandwidth)
+        cloud.log_weights = np.zeros(n)
+        cloud.weights = self._uniform()
+        ll, target = likelihood
+        return _PendingMove(ll[idx], target, chol, moments.mean)
+
+
+@dataclass(frozen=True, slots=True)
+class _Moments:
+    """The step's estimates from the weighted cloud before any resampling (step 5)."""
+
+    mean: FloatArray
+    var: FloatArray
+    mu_front: float
+    mu_rear: float
+    accel_m_s2: float
+    fz_front_n: float
+    fz_rear_n: float
+
+    @classmethod
+    def of(cls, cloud: _Cloud, pred: PredictOutput, fz_f: float, fz_r: float) -> _Moments:
+        """The friction and acceleration over this cycle's prediction, and the moments."""
+        w = cloud.weights
+        mu_front = dot(pred.mu_front, w)
+        mu_rear = dot(pred.mu_rear, w)
+        accel = dot(pred.accel_m_s2, w)
+        mean, var = weighted_mean_var(cloud.x, w)
+        return cls(mean, var, mu_front, mu_rear, accel, fz_f, fz_r)
+
+    def estimate(
+        self,
+        cloud: _Cloud,
+        ess: float,
+        resampled: bool,
+        reinitialised: bool,
+        retro_reset: bool,
+        rejected: int,
+    ) -> Estimate:
+        """The :class:`Estimate` (paper eq. exp), with the cloud after any resampling."""
+        d_mean, d_var = float(self.mean[Row.D]), float(self.var[Row.D])
+        fz_r = self.fz_rear_n
         return Estimate(
-            belief=Belief(x, self._weights, mean),
-            mean=mean,
-            var=cov_diag,
-            mu_front=mu_front,
-            mu_rear=mu_rear,
+            belief=Belief(cloud.x, cloud.weights, self.mean),
+            mean=self.mean,
+            var=self.var,
+            mu_front=self.mu_front,
+            mu_rear=self.mu_rear,
             peak_mu=d_mean,
             peak_mu_std=math.sqrt(d_var),
-            fz_front_n=fz_f,
+            fz_front_n=self.fz_front_n,
             fz_rear_n=fz_r,
             fmax_rear_mean_n=d_mean * fz_r,
             fmax_rear_var_n2=d_var * fz_r * fz_r,
-            accel_m_s2=self._accel_m_s2,
+            accel_m_s2=self.accel_m_s2,
             ess=ess,
             resampled=resampled,
-            reinitialised=reinit,
-            retro_reset=retro,
+            reinitialised=reinitialised,
+            retro_reset=retro_reset,
             rejected_measurements=rejected,
         )
 
@@ -512,62 +623,61 @@ def _add_state_noise(x: FloatArray, eps: npt.NDArray[np.float32], sd: FloatArray
             x[r, i] += s * np.float64(eps[r, i])
 
 
+class MoveKernel(NamedTuple):
+    """The move's kernel: factor, centre and shrinkage (module docstring, step 4)."""
+
+    chol: FloatArray
+    """The (7, 7) lower-triangular kernel factor L."""
+    mean: FloatArray
+    """The centres' shrinkage target :math:`\\bar x` per row."""
+    shrink: FloatArray
+    """The shrinkage s per row (0 for the states)."""
+
+
 def move(
     particles: FloatArray,
     log_target: FloatArray,
     target: tuple[FloatArray, FloatArray],
-    low: FloatArray,
-    high: FloatArray,
-    chol: FloatArray,
-    mean: FloatArray,
-    shrink: FloatArray,
+    bounds: tuple[FloatArray, FloatArray],
+    kernel: MoveKernel,
     rng: np.random.Generator,
     accepted: npt.NDArray[np.bool_],
-    normals: npt.NDArray[np.float32] | None = None,
-    exponentials: npt.NDArray[np.float32] | None = None,
+    draws: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None,
 ) -> None:
     r"""Jitter every particle with the kernel and accept it by Metropolis-Hastings, in place.
 
     The step's move (module docstring, step 4; :func:`_move_kernel`). ``particles``
     (7, N), C-contiguous; ``log_target`` its :func:`log_likelihood` under ``target``
-    (k, y-bar per row, :func:`_quadratic_target`) and the bounds ``low``, ``high``;
-    ``chol`` the (7, 7) lower-triangular kernel factor L; ``mean`` and ``shrink`` the
-    centres' :math:`\bar x` and s per row. The draws (7 normals and one exponential per
-    particle) come from ``rng`` (:mod:`tval_ecu.core.noise`), into the float32 buffers
-    ``normals`` (7, N) and ``exponentials`` (N,) where given; ``accepted`` (N,) is set to
-    the decisions.
+    (k, y-bar per row, :func:`_quadratic_target`) and ``bounds`` (low, high per row);
+    ``kernel`` the factor L and the centres' :math:`\bar x` and s. The draws (7 normals
+    and one exponential per particle) come from ``rng`` (:mod:`tval_ecu.core.noise`),
+    into the float32 buffers ``draws`` ((7, N) and (N,)) where given; ``accepted`` (N,) is
+    set to the decisions.
     """
     if particles.shape[0] != N_DIMS or not particles.flags.c_contiguous:
         raise ValueError("particles must be a C-contiguous (7, N) array")
     n = particles.shape[1]
-    if normals is None:
-        normals = np.empty((N_DIMS, n), dtype=np.float32)
-    if exponentials is None:
-        exponentials = np.empty(n, dtype=np.float32)
+    if draws is None:
+        draws = np.empty((N_DIMS, n), dtype=np.float32), np.empty(n, dtype=np.float32)
+    normals, exponentials = draws
     standard_normal(rng, normals)
     standard_exponential(rng, exponentials)
 
     def values(a: FloatArray) -> tuple[float, ...]:
         return tuple(float(v) for v in a)
 
-    _move_kernel(
-        particles, log_target, values(target[0]), values(target[1]), values(low),
-        values(high), values(chol[_TRIL]), values(mean), values(shrink),
-        normals, exponentials, accepted,
+    constants = (
+        values(target[0]), values(target[1]), values(bounds[0]), values(bounds[1]),
+        values(kernel.chol[_TRIL]), values(kernel.mean), values(kernel.shrink),
     )  # fmt: skip
+    _move_kernel(particles, log_target, constants, normals, exponentials, accepted)
 
 
 @jit.kernel
 def _move_kernel(
     x: FloatArray,
     ll: FloatArray,
-    k: tuple[float, ...],
-    y: tuple[float, ...],
-    low: tuple[float, ...],
-    high: tuple[float, ...],
-    chol: tuple[float, ...],
-    mean: tuple[float, ...],
-    shrink: tuple[float, ...],
+    constants: tuple[tuple[float, ...], ...],
     normals: npt.NDArray[np.float32],
     exponentials: npt.NDArray[np.float32],
     accepted: npt.NDArray[np.bool_],
@@ -583,8 +693,9 @@ def _move_kernel(
                                 x^i, & \text{otherwise} \end{cases}
 
     with :math:`\log\pi(x) = -\sum_r k_r (x_r - \bar y_r)^2` inside the bounds and
-    :math:`-\infty` outside (:func:`log_likelihood`; ``ll`` holds it for x), ``shrink``
-    s per row, L lower-triangular (``chol``: its 28 entries row by row),
+    :math:`-\infty` outside (:func:`log_likelihood`; ``ll`` holds it for x); ``constants``
+    holds, as tuples, k and y-bar, the bounds low and high, L lower-triangular (its 28
+    entries row by row), the centres' :math:`\bar x` and the shrinkage s per row,
     :math:`\varepsilon^i` column i of ``normals`` and :math:`E^i \sim \mathrm{Exp}(1)`
     (:math:`-\ln u^i`) entry i of ``exponentials``. Written for the filter's seven rows,
     unrolled, with the constants passed as tuples (values, which no store can alias), so
@@ -592,6 +703,7 @@ def _move_kernel(
     is a separate pass: LLVM does not vectorise it here, and inside this loop it kept
     the whole loop scalar.)
     """
+    k, y, low, high, chol, mean, shrink = constants
     k0, k1, k2, k3, k4, k5, k6 = k
     y0, y1, y2, y3, y4, y5, y6 = y
     lo0, lo1, lo2, lo3, lo4, lo5, lo6 = low

@@ -51,7 +51,7 @@ import numpy.typing as npt
 
 from tval_ecu import jit
 from tval_ecu.core.tyre import SLIP_SPEED_FLOOR_M_S, mu_and_slope_1, mu_and_slope_2
-from tval_ecu.vehicle import GRAVITY_M_S2, VehicleParams
+from tval_ecu.core.vehicle import GRAVITY_M_S2, VehicleParams
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -157,39 +157,24 @@ class LongitudinalModel:
         n = particles.shape[1]
         if out is None:
             out = PredictOutput(*(np.empty(n, dtype=particles.dtype) for _ in range(3)))
-        _predict_kernel(
-            particles,
-            real(torque_front_nm),
-            real(torque_rear_nm),
-            real(fz_front_n),
-            real(fz_rear_n),
+        inputs = (
+            real(torque_front_nm), real(torque_rear_nm), real(fz_front_n), real(fz_rear_n),
             real(dt_s),
-            self.step_constants(particles.dtype),
-            out.mu_front,
-            out.mu_rear,
-            out.accel_m_s2,
-            c,
-        )
+        )  # fmt: skip
+        outputs = (out.mu_front, out.mu_rear, out.accel_m_s2)
+        _predict_kernel(particles, inputs, self.step_constants(particles.dtype), outputs, c)
         return out
 
 
 @jit.inline
 def _solve(
-    slope_f: float,
-    slope_r: float,
-    fz_f: float,
-    fz_r: float,
-    dk_dv_f: float,
-    dk_dv_r: float,
+    slopes: tuple[float, float],
+    wheels: tuple[float, float, float, float],
     r_inv_den: float,
-    hf_v: float,
-    hf_wf: float,
-    hf_wr: float,
+    hf: tuple[float, float, float],
     d_drag: float,
     h: float,
-    R: float,
-    m: float,
-    iw: float,
+    k: StepConstants,
     c: jit.Real,
 ) -> tuple[float, float, float]:
     r"""The step's linear system :math:`(I - h J)\,\Delta x = h f` in closed form.
@@ -197,8 +182,16 @@ def _solve(
     J is arrow-shaped: :math:`J_{12} = 2 b_f / m`, :math:`J_{21} = -R a_f / I_w`,
     :math:`J_{22} = -R b_f / I_w` (rear alike), with :math:`a = dF/dv = F_z \mu' d\kappa/dv
     \le 0` and :math:`b = dF/d\omega = F_z \mu' R / \max(|v|, v_{min}) \ge 0`; the
-    wheel rows are eliminated into the body row.
+    wheel rows are eliminated into the body row. ``slopes`` are the front and rear
+    :math:`\mu'`, ``wheels`` :math:`(F_{z,f}, F_{z,r}, d\kappa_f/dv, d\kappa_r/dv)`,
+    ``r_inv_den`` :math:`R / \max(|v|, v_{min})`, ``hf`` the right-hand side
+    :math:`h f` (body, front wheel, rear wheel) and ``d_drag`` the drag's term of
+    :math:`-h J_{11}`.
     """
+    slope_f, slope_r = slopes
+    fz_f, fz_r, dk_dv_f, dk_dv_r = wheels
+    hf_v, hf_wf, hf_wr = hf
+    R, m, iw = k.radius_m, k.mass_kg, k.inertia_kg_m2
     g_f = fz_f * slope_f
     g_r = fz_r * slope_r
     a_f = g_f * dk_dv_f
@@ -231,26 +224,22 @@ def _solve(
 
 @jit.inline
 def step_1(
-    v: float,
-    wf: float,
-    wr: float,
-    B: float,
-    C: float,
-    D: float,
-    E: float,
-    torque_front_nm: float,
-    torque_rear_nm: float,
-    fz_f: float,
-    fz_r: float,
-    h: float,
+    states: tuple[float, float, float],
+    mf: tuple[float, float, float, float],
+    inputs: tuple[float, float, float, float, float],
     k: StepConstants,
     c: jit.Real,
 ) -> tuple[float, float, float, float, float, float]:
     """One linearly implicit step of one particle (module docstring).
 
-    Returns the new (v, omega_f, omega_r), the friction of each axle at the step's start
-    and the body acceleration f_v there.
+    ``states`` is (v, omega_f, omega_r), ``mf`` the Magic Formula's (B, C, D, E) and
+    ``inputs`` the step's (torque front, torque rear, F_z front, F_z rear, h). Returns
+    the new (v, omega_f, omega_r), the friction of each axle at the step's start and the
+    body acceleration f_v there.
     """
+    v, wf, wr = states
+    B, C, D, E = mf
+    torque_front_nm, torque_rear_nm, fz_f, fz_r, h = inputs
     R, m, iw, drag_k = k.radius_m, k.mass_kg, k.inertia_kg_m2, k.drag_k
     floor, small_slip = k.slip_floor_m_s, k.small_slip
     roll_f = k.rolling * R * fz_f
@@ -271,14 +260,13 @@ def step_1(
     dk_dv_f = -wf * R * inv_den * inv_den if above else -inv_den
     dk_dv_r = -wr * R * inv_den * inv_den if above else -inv_den
     d_drag = h * c.two * drag_k * av / m
+    wheels = (fz_f, fz_r, dk_dv_f, dk_dv_r)
+    hf = (hf_v, hf_wf, hf_wr)
     # First with the tangent slope's stable part (exact for small steps, and
     # right when a wheel is being loaded towards and past its peak).
     s_f = max(s_f, c.zero)
     s_r = max(s_r, c.zero)
-    dv, dwf, dwr = _solve(
-        s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
-        d_drag, h, R, m, iw, c,
-    )  # fmt: skip
+    dv, dwf, dwr = _solve((s_f, s_r), wheels, R * inv_den, hf, d_drag, h, k, c)
     # A wheel being unloaded (|slip| falling, or slip crossing zero) would
     # overshoot its equilibrium with the tangent, which underestimates the chord
     # of the concave curve: there use the chord from the origin, mu / kappa
@@ -299,10 +287,7 @@ def step_1(
         s_f = max(s_f, bcd if small_f else mu_f * q * kr)
     if new_r * kappa_r < kappa_r * kappa_r:
         s_r = max(s_r, bcd if small_r else mu_r * q * kf)
-    dv, dwf, dwr = _solve(
-        s_f, s_r, fz_f, fz_r, dk_dv_f, dk_dv_r, R * inv_den, hf_v, hf_wf, hf_wr,
-        d_drag, h, R, m, iw, c,
-    )  # fmt: skip
+    dv, dwf, dwr = _solve((s_f, s_r), wheels, R * inv_den, hf, d_drag, h, k, c)
     return v + dv, wf + dwf, wr + dwr, mu_f, mu_r, f_v
 
 
@@ -311,13 +296,8 @@ def rear_wheel_step_1(
     v: float,
     dv: float,
     wr: float,
-    B: float,
-    C: float,
-    D: float,
-    E: float,
-    torque_rear_nm: float,
-    fz_r: float,
-    h: float,
+    mf: tuple[float, float, float, float],
+    inputs: tuple[float, float, float],
     k: StepConstants,
     c: jit.Real,
 ) -> float:
@@ -336,8 +316,12 @@ def rear_wheel_step_1(
     with the slope s the tangent's stable part :math:`\max(\mu', 0)`, or the chord
     :math:`\max(s, \mu/\kappa)` where the step unloads the wheel (the same rule as
     :func:`step_1`, of which this is the rear row with the body row replaced by the
-    prescribed :math:`\Delta v`). Returns the new :math:`\omega_r`.
+    prescribed :math:`\Delta v`). ``mf`` is the Magic Formula's (B, C, D, E) and
+    ``inputs`` the step's (rear torque :math:`u_r`, :math:`F_{z,r}`, h). Returns the new
+    :math:`\omega_r`.
     """
+    B, C, D, E = mf
+    torque_rear_nm, fz_r, h = inputs
     R, iw = k.radius_m, k.inertia_kg_m2
     floor = k.slip_floor_m_s
     av = abs(v)
@@ -362,20 +346,18 @@ def rear_wheel_step_1(
 @jit.kernel
 def _predict_kernel(
     x: FloatArray,
-    torque_front_nm: float,
-    torque_rear_nm: float,
-    fz_f: float,
-    fz_r: float,
-    h: float,
+    inputs: tuple[float, float, float, float, float],
     k: StepConstants,
-    mu_f_out: FloatArray,
-    mu_r_out: FloatArray,
-    accel_out: FloatArray,
+    out: tuple[FloatArray, FloatArray, FloatArray],
     c: jit.Real,
 ) -> None:
-    """One linearly implicit step of every particle (:func:`step_1`), in place."""
+    """One linearly implicit step of every particle (:func:`step_1`), in place.
+
+    ``inputs`` as :func:`step_1` takes them; ``out`` receives each particle's front and
+    rear friction and body acceleration.
+    """
+    mu_f_out, mu_r_out, accel_out = out
     for i in range(x.shape[1]):
         x[0, i], x[1, i], x[2, i], mu_f_out[i], mu_r_out[i], accel_out[i] = step_1(
-            x[0, i], x[1, i], x[2, i], x[3, i], x[4, i], x[5, i], x[6, i],
-            torque_front_nm, torque_rear_nm, fz_f, fz_r, h, k, c,
-        )  # fmt: skip
+            (x[0, i], x[1, i], x[2, i]), (x[3, i], x[4, i], x[5, i], x[6, i]), inputs, k, c
+        )

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from tval_ecu.core.allocation import driver_wheel_torques
-from tval_ecu.core.controller.dcee import dcee_action
+from tval_ecu.core.controller.dcee import DceeInput, dcee_action, subsample
 from tval_ecu.core.controller.regulation import (
     availability_ok,
     blend,
@@ -19,15 +19,13 @@ from tval_ecu.core.controller.regulation import (
     stability_ok,
     understeer_gradient,
 )
-from tval_ecu.core.controller.tuning import (
-    TuningError,
-    TvalTuning,
-    default_tuning_path,
-    load_tuning,
-    parse_tuning,
-)
+from tval_ecu.core.controller.tuning import TuningError, TvalTuning
 from tval_ecu.core.controller.tval import (
+    Demand,
+    RearFeedback,
+    TvalInput,
     TvalPolicy,
+    TvalSetup,
     TvalState,
     delta_p_steps,
     release_steps,
@@ -35,10 +33,13 @@ from tval_ecu.core.controller.tval import (
     settling,
     tval_step,
 )
+from tval_ecu.core.estimator.belief import Belief, Row
 from tval_ecu.core.estimator.model import LongitudinalModel
 from tval_ecu.core.prior import PRIOR_BOX
+from tval_ecu.core.vehicle import GRAVITY_M_S2
 from tval_ecu.tomlfile import read_toml
-from tval_ecu.vehicle import GRAVITY_M_S2, load_vehicle
+from tval_ecu.tuning_file import default_tuning_path, load_tuning, parse_tuning
+from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
 MODEL = LongitudinalModel(VEHICLE)
@@ -53,10 +54,10 @@ def belief(d=0.5, n=400, speed=20.0, spread=0.0, seed=0):
     """Free-rolling car at ``speed``, one tyre (B 10, C 1.5, E 0), D around ``d``."""
     rng = np.random.default_rng(seed)
     x = np.empty((7, n))
-    x[0] = speed
-    x[1] = x[2] = speed / VEHICLE.radius_m
-    x[3], x[4], x[6] = 10.0, 1.5, 0.0
-    x[5] = d + spread * rng.standard_normal(n)
+    x[Row.SPEED] = speed
+    x[Row.OMEGA_FRONT] = x[Row.OMEGA_REAR] = speed / VEHICLE.radius_m
+    x[Row.B], x[Row.C], x[Row.E] = 10.0, 1.5, 0.0
+    x[Row.D] = d + spread * rng.standard_normal(n)
     return x, np.full(n, 1.0 / n)
 
 
@@ -65,29 +66,31 @@ def settle(x, rear_nm, speed=20.0):
     x = x.copy()
     for _ in range(200):
         MODEL.predict(x, 0.0, rear_nm, FZ_F, FZ_R, 0.0025)
-        x[0] = speed
+        x[Row.SPEED] = speed
     return x
 
 
-def act(x, w, rear_prev, increments=TUNING.increments_nm, rollout_dtype=np.float32):
-    return dcee_action(
-        x,
-        w,
-        MODEL,
-        rear_prev,
-        0.0,
-        FZ_R,
-        0.066,
-        DT,
-        increments,
-        LIMITS,
-        MAX_STEP,
-        0.5,
-        1000,
-        TUNING.dcee_substeps,
-        TUNING.horizon_steps,
-        rollout_dtype,
+def cloud(x, w):
+    """The typed belief of particles ``x`` and weights ``w`` (its mean: theirs)."""
+    return Belief(x, w, x @ w)
+
+
+def dcee_input(rear_prev, a_ref=0.0, horizon_s=0.066):
+    return DceeInput(
+        rear_prev_nm=rear_prev,
+        body_accel_m_s2=a_ref,
+        fz_rear_n=FZ_R,
+        horizon_s=horizon_s,
+        period_s=DT,
+        torque_limits_nm=LIMITS,
+        max_step_nm=MAX_STEP,
+        wheel_variance_rad2_s2=0.5,
     )
+
+
+def act(x, w, rear_prev, increments=TUNING.increments_nm, rollout_dtype=np.float32):
+    tuning = dataclasses.replace(TUNING, increments_nm=increments, dcee_particles=1000)
+    return dcee_action(cloud(x, w), dcee_input(rear_prev), tuning, MODEL, rollout_dtype)
 
 
 def peak_torque(d):
@@ -117,9 +120,9 @@ def prior_belief(speed, n=2000, seed=3):
     rng = np.random.default_rng(seed)
     box = np.array(list(PRIOR_BOX.values()))
     x = box[:, :1] + (box[:, 1:] - box[:, :1]) * rng.random((7, n))
-    x[0] = speed + 0.05 * rng.standard_normal(n)
-    x[1] = x[0] / VEHICLE.radius_m
-    x[2] = x[0] * (1.0 + rng.uniform(0.0, 0.08, n)) / VEHICLE.radius_m
+    x[Row.SPEED] = speed + 0.05 * rng.standard_normal(n)
+    x[Row.OMEGA_FRONT] = x[Row.SPEED] / VEHICLE.radius_m
+    x[Row.OMEGA_REAR] = x[Row.SPEED] * (1.0 + rng.uniform(0.0, 0.08, n)) / VEHICLE.radius_m
     return x, rng.dirichlet(np.ones(n))
 
 
@@ -146,12 +149,10 @@ def test_dcee_rollouts_follow_the_requested_acceleration_and_a_bad_one_counts_as
     horizon = 0.066
 
     def with_accel(a_ref):
-        return dcee_action(
-            x, w, MODEL, 200.0, a_ref, FZ_R, horizon, DT, TUNING.increments_nm, LIMITS,
-            MAX_STEP, 0.5, 1000, TUNING.dcee_substeps, TUNING.horizon_steps,
-        )  # fmt: skip
+        tuning = dataclasses.replace(TUNING, dcee_particles=1000)
+        return dcee_action(cloud(x, w), dcee_input(200.0, a_ref, horizon), tuning, MODEL)
 
-    speed = float(w @ x[0])
+    speed = float(w @ x[Row.SPEED])
     assert with_accel(1.5).speed_m_s == pytest.approx(speed + 1.5 * horizon, abs=1e-4)
     assert with_accel(0.0).speed_m_s == pytest.approx(speed, abs=1e-4)
     bad, zero = with_accel(math.nan), with_accel(0.0)
@@ -180,7 +181,22 @@ def test_predicted_variance_falls_only_where_the_action_separates_the_particles(
     assert linear.s2_pred_n2 == pytest.approx(linear.s2_now_n2, rel=0.02)
     at_peak = act(settle(x, peak_torque(0.5)), w, rear_prev=peak_torque(0.5))
     assert at_peak.s2_pred_n2 < 0.5 * at_peak.s2_now_n2
-    assert at_peak.s2_now_n2 == pytest.approx(np.var(x[5]) * FZ_R**2, rel=1e-9)
+    assert at_peak.s2_now_n2 == pytest.approx(np.var(x[Row.D]) * FZ_R**2, rel=1e-9)
+
+
+def test_subsample_takes_every_strided_particle_with_its_d_and_renormalised_weight():
+    """The DCEE's subsample (dcee.py): every N // M-th column of the belief in the
+    rollouts' type, its D row in float64 and its weights renormalised; uniform weights
+    where they are all zero."""
+    x, _ = prior_belief(12.0, n=1000)
+    w = np.random.default_rng(1).dirichlet(np.ones(1000))
+    sub, d, ws = subsample(cloud(x, w), 300, np.float32)
+    assert sub.dtype == np.float32 and sub.flags.c_contiguous and sub.shape == (7, 334)
+    np.testing.assert_array_equal(sub, x[:, ::3].astype(np.float32))
+    np.testing.assert_array_equal(d, x[Row.D, ::3])
+    np.testing.assert_allclose(ws, w[::3] / w[::3].sum(), rtol=1e-12)
+    _, _, uniform = subsample(cloud(x, np.zeros(1000)), 300)
+    np.testing.assert_array_equal(uniform, np.full(334, 1.0 / 334))
 
 
 def test_energy_switch_exact_points():
@@ -262,32 +278,26 @@ def step(
     driver=None,
     tuning=TUNING,
 ):
-    """One tval_step on a toy belief; ``driver`` defaults to the driver's torques for
-    ``a_ref``, ``present_n`` / ``applied_nm`` / ``slip`` to no feedback and no measured slip."""
+    """One tval_step on a toy belief whose mean D (the estimated peak) is ``peak``;
+    ``driver`` defaults to the driver's torques for ``a_ref``, ``present_n`` /
+    ``applied_nm`` / ``slip`` to no feedback and no measured slip."""
     if driver is None:
-        fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
-        driver = (fl, fr, rl, rr)
-    return tval_step(
-        x,
-        w,
-        x @ w,
-        peak,
-        MODEL,
-        FZ_F,
-        FZ_R,
-        a_ref,
-        driver,
-        present_n,
-        applied_nm,
-        slip,
-        allowed,
-        False,
-        state,
-        tuning,
-        policy,
-        10_000_000,
-        0.5,
+        driver = driver_torques(a_ref)
+    mean = x @ w
+    mean[Row.D] = peak
+    inputs = TvalInput(
+        demand=Demand(a_ref, driver, FZ_F, FZ_R),
+        rear=RearFeedback(force_n=present_n, applied_nm=applied_nm, slip=slip),
+        allowed=allowed,
+        degraded=False,
     )
+    setup = TvalSetup(MODEL, tuning, policy, 10_000_000, 0.5)
+    return tval_step(Belief(x, w, mean), inputs, state, setup)
+
+
+def driver_torques(a_ref):
+    fl, fr, rl, rr = (float(t) for t in driver_wheel_torques(a_ref, VEHICLE))
+    return (fl, fr, rl, rr)
 
 
 def test_tval_step_reactive_front_keeps_the_total_force_and_respects_limits():
@@ -307,11 +317,14 @@ def test_tval_step_not_allowed_clears_the_counter_and_policies_force_the_request
     x, w = belief(d=0.5, spread=0.1)
     state = TvalState(count=70, energy_on=True)
     decision, new = step(x, w, state, allowed=False)
-    assert new.count == 0 and decision.weight == 0.0 and not decision.req_active
+    assert new.count == 0 and decision.blend_weight == 0.0 and not decision.req_active
+    # At w1 = 0 the torques to apply are the driver's, exactly.
+    fl, _, rl, _ = driver_torques(0.0)
+    assert decision.vehicle_nm == (fl, fl, rl, rl)
     on, _ = step(x, w, TvalState(), policy=TvalPolicy.ALWAYS_ON)
-    assert on.req_active and on.weight == 0.01
+    assert on.req_active and on.blend_weight == 0.01 and on.rising
     off, _ = step(x, w, TvalState(count=5), policy=TvalPolicy.PASSIVE)
-    assert not off.req_active and off.weight == 0.04
+    assert not off.req_active and off.blend_weight == 0.04 and not off.rising
 
 
 def test_tuning_file_matches_the_defaults_and_bad_values_name_their_key(tmp_path):
@@ -398,11 +411,11 @@ def test_spin_limit_cuts_to_the_drivers_torque_when_the_belief_overstates_the_gr
 
 
 def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch):
-    """Measured on short-mixed (seed 7, 6.2 m/s): a rear wheel at a slip of 0.22, past
-    its peak, had its torque cut by 100 N m twice; the front, answering the torque
-    balance, relieved its braking while the regripping wheel's force rose (its inertia
-    gives up speed into the road): +1.0 m/s^2. Past the peak the front now answers at
-    least the present rear force on a cut (peak 0.44 m/s^2 on that run)."""
+    """A rear wheel past its peak whose torque the DCEE cuts keeps giving at least its
+    present force while it slows back to the peak (its inertia gives up speed into the
+    road): the front, answering the torque balance alone, would relieve its braking and
+    the car would gain acceleration; past the peak it answers at least the present rear
+    force."""
     from tval_ecu.core.controller import tval as tval_module
     from tval_ecu.core.tyre import mu, peak
 
@@ -414,7 +427,7 @@ def test_reactive_front_keeps_braking_for_a_rear_wheel_past_its_peak(monkeypatch
 
     def front_nm(slip, tuning=TUNING):
         present = float(mu(slip, 10.0, 1.5, 0.5, 0.0)) * FZ_R
-        x[2] = 10.0 * (1.0 + slip) / VEHICLE.radius_m  # the belief's rear wheel at that slip
+        x[Row.OMEGA_REAR] = 10.0 * (1.0 + slip) / VEHICLE.radius_m  # the belief's rear wheel
         state = TvalState(rear_nm=applied, count=100, energy_on=True)
         decision, _ = step(
             x, w, state, present_n=present, applied_nm=applied, slip=slip,
@@ -449,16 +462,16 @@ def test_past_peak_judges_the_beliefs_mean_slope_not_its_mean_parameters_curve()
     slip = 0.14
     x, w = belief(d=0.5, n=400, speed=10.0)
     for share_sharp, expected in ((0.3, False), (0.9, True), (0.0, False), (1.0, True)):
-        x[6] = np.where(np.arange(400) < round(400 * share_sharp), -8.0, 1.0)
-        mean_slope = float(w @ mu_and_slope(slip, x[3], x[4], x[5], x[6])[1])
+        x[Row.E] = np.where(np.arange(400) < round(400 * share_sharp), -8.0, 1.0)
+        mean_slope = float(w @ mu_and_slope(slip, *cloud(x, w).magic_formula)[1])
         assert (mean_slope < 0.0) == expected
-        assert past_peak(slip, x, w) == expected
-        assert past_peak(-slip, x, w) == expected  # braking: the same curve, mirrored
+        assert past_peak(slip, cloud(x, w)) == expected
+        assert past_peak(-slip, cloud(x, w)) == expected  # braking: the same curve, mirrored
     # The mean parameters' curve of the 30 % belief falls there.
-    x[6] = np.where(np.arange(400) < 120, -8.0, 1.0)
-    e_mean = float(w @ x[6])
+    x[Row.E] = np.where(np.arange(400) < 120, -8.0, 1.0)
+    e_mean = float(w @ x[Row.E])
     assert float(mu_and_slope(slip, 10.0, 1.5, 0.5, e_mean)[1]) < 0.0
-    assert not past_peak(slip, x, w)
+    assert not past_peak(slip, cloud(x, w))
 
 
 def test_reactive_front_answers_the_share_front_anticipation_of_a_rear_step():
@@ -531,7 +544,7 @@ def test_energy_switch_waits_for_d_to_settle_for_at_most_max_dwell():
     held, state = step(x, w, at_full)
     assert held.req_energy and held.req_active and state.dwell_count == release + 1
     released, state = step(x, w, dataclasses.replace(at_full, d_settled=True))
-    assert not released.req_energy and state.dwell_count == 0 and released.weight == 0.99
+    assert not released.req_energy and state.dwell_count == 0 and released.blend_weight == 0.99
     timed_out, _ = step(x, w, dataclasses.replace(at_full, dwell_count=max_dwell - 1))
     assert not timed_out.req_energy
     old, _ = step(x, w, at_full, tuning=dataclasses.replace(TUNING, max_dwell_s=0.0))

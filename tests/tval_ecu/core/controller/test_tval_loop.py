@@ -36,11 +36,10 @@ def tval_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
-    """Measured (seed 7): D error at the cycles' ends +3.2 % (dry, the start-up cycle at
-    6.2 m/s), +1.8 % (the wet set), -3.0 % (snow); seed 8: +2.0, +1.5, +1.0 %. (When the
-    scenario started in EUDC's 2 m/s crawl the start-up cycle had its own 7 % bound: it
-    ended at +2.5 %, and at +5.7 % before the reactive front answered the measured slip.)
-    """
+    """Every learning cycle of short-mixed (dry start-up cycle at 6.2 m/s, the wet set,
+    snow) reaches w1 = 1 and ends with D within 5 %, the maximum rear force's standard
+    deviation at least 90 % below the prior's, and starts within 0.3 s of the rain
+    sensor's change."""
     figures = tval_run.summary["tval"]
     cycles = figures["cycles"]
     assert [c["surface"] for c in cycles] == ["dry", "custom@15s", "snow"]
@@ -63,7 +62,6 @@ def test_one_learning_cycle_per_road_identifies_d_within_5_percent(tval_run):
 def test_tval_keeps_the_drivers_acceleration_and_the_motor_limits(tval_run):
     ts, s = tval_run.timeseries, tval_run.summary
     assert s["speed_error_max_kmh"] < 2.0
-    # Measured: RMS 0.060 / 0.046, peak 0.37 / 0.35 m/s^2 (seeds 7 / 8).
     assert s["tval"]["accel_error_active_m_s2"]["rms"] <= 0.2
     assert s["tval"]["accel_error_active_m_s2"]["peak"] <= 0.5
     torque = ts["torque_nm"]

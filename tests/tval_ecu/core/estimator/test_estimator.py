@@ -1,5 +1,6 @@
 """The estimator: SMC building blocks, the model's stable step, the filter on the plant."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -12,7 +13,9 @@ from sim_bench.surfaces import BUILTIN_SURFACES
 from tval_ecu import jit
 from tval_ecu.core.estimator.filter import (
     EstimatorParams,
+    FilterState,
     Measurements,
+    MoveKernel,
     ParticleFilter,
     log_likelihood,
     move,
@@ -201,7 +204,8 @@ def test_the_move_leaves_its_target_invariant():
     for _ in range(40):
         before = x.copy()
         ll = log_likelihood(x, k, y, low, high)
-        move(x, ll, (k, y), low, high, chol, np.zeros(7), np.zeros(7), rng, accepted)
+        kernel = MoveKernel(chol, np.zeros(7), np.zeros(7))
+        move(x, ll, (k, y), (low, high), kernel, rng, accepted)
         moved += int(accepted.sum())
         assert np.array_equal(x[:, ~accepted], before[:, ~accepted])
     assert 0.2 < moved / (40 * n) < 0.9
@@ -280,7 +284,7 @@ def test_rear_wheel_step_with_the_body_prescribed_is_stable_and_follows_the_refe
     v_ref, wr_ref = v, wr
     slips = []
     for _ in range(50):
-        wr = rear_wheel_step_1(v, accel * DT, wr, b, c_shape, d, e, torque, fz_r, DT, k, c)
+        wr = rear_wheel_step_1(v, accel * DT, wr, (b, c_shape, d, e), (torque, fz_r, DT), k, c)
         v += accel * DT
         assert math.isfinite(wr)
         slips.append(float(slip_ratio(wr, v, R)))
@@ -312,8 +316,26 @@ def test_forward_euler_at_10_ms_would_diverge_where_the_step_is_stable():
 # --- the filter ----------------------------------------------------------------------
 
 
+class SteppedFilter:
+    """The filter with its state kept here, stepped state to state (the tests' driver)."""
+
+    def __init__(self, n, seed, **kw):
+        self.pf = ParticleFilter(MODEL, EstimatorParams(n_particles=n, **kw))
+        self.state = FilterState.unstarted(np.random.default_rng(seed))
+
+    def initialise(self, meas):
+        self.state = self.pf.initialise(self.state, meas)
+
+    def step(self, *args):
+        est, self.state = self.pf.step(self.state, *args)
+        return est
+
+    def __getattr__(self, name):  # particles, log_weights, theta0, counters
+        return getattr(self.state, name)
+
+
 def make_filter(n=2000, seed=1, **kw):
-    return ParticleFilter(MODEL, EstimatorParams(n_particles=n, **kw), np.random.default_rng(seed))
+    return SteppedFilter(n, seed, **kw)
 
 
 def steady(v=20.0):
@@ -403,7 +425,9 @@ def test_a_lost_filter_reinitialises_around_the_measurements_and_says_so():
     assert est.mean[0] == pytest.approx(30.0, abs=0.1)
     np.testing.assert_array_equal(pf.particles[3:], pf.theta0)
     # Particles that went non-finite get no weight; all of them: re-initialise.
-    pf.particles[0, :] = np.nan
+    nan_speeds = pf.particles.copy()
+    nan_speeds[0, :] = np.nan
+    pf.state = dataclasses.replace(pf.state, particles=nan_speeds)
     est = pf.step(Measurements(30.0, (w, w, w, w)), 0.0, 0.0, DT, "dry")
     assert est.reinitialised and np.all(np.isfinite(est.mean))
 
@@ -453,18 +477,11 @@ def test_holding_the_rear_wheel_at_its_peak_identifies_d_within_5_percent_in_hal
     The weighted mean of D can drift a few per cent above the truth while the wheel is
     held at its peak: the data bound D from below (the force at the peak slip), and
     curves with a higher peak elsewhere still pass through that point. On dry the data
-    also leave the curve's shape open: some seeds settle on a curve with the right peak
-    but the wrong shape (C at the box edge, 1.7), whose friction at the held slip reads
-    0.75-0.89 of the truth, and once in a while on a lower peak. Measured over seeds
-    1..16 with this filter (float32 draws, the move deferred by one step): D inside the
-    5 % band within 0.5 s and within 6 % at the end for 14 of 16 dry seeds (seed 2
-    settles at -9.3 %, seed 12 at -6.2 %), 16 of 16 wet and snow; final error dry
-    -9.3..+2.4 %, wet -5.8..+3.4 %, snow +1.3..+5.0 %; the friction at the held slip
-    within 5 % on 13 of 16 dry seeds, 15 of 16 wet and 16 of 16 snow. (The previous
-    filter: D 15 of 16 dry, friction 10 of 16 dry; with float32 draws but the move in
-    the same step, D 16 of 16, friction 9 of 16 dry.) So D and the friction are checked
-    on three seeds in four per surface, except the friction on dry, on two in four, and
-    the belief's contraction on all.
+    also leave the curve's shape open: a seed may settle on a curve with the right peak
+    but the wrong shape (C at the box edge), whose friction at the held slip is low, or
+    on a lower peak. So D and the friction are checked on three seeds in four per
+    surface, except the friction on dry, on two in four, and the belief's contraction
+    on all (docs/estimator.md gives the figures over 16 seeds).
     """
     friction_ok = 0
     d_ok = 0

@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from tests.helpers import DB, P, received, run_cycles, send_inputs
+from tests.helpers import DB, P, input_transmitters, received, run_cycles, send_inputs
 from tests.tval_ecu.core.test_step import PARAMS, inputs
 from tval_ecu.can import frames
 from tval_ecu.config import default_config
@@ -31,17 +31,17 @@ class SteppingClock(SimulatedClock):
 def test_overruns_and_step_time_reach_status_and_diag(buses):
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
-    counters: dict[str, int] = {}
-    run_cycles(app, bench, counters, range(10))
+    inputs = input_transmitters()
+    run_cycles(app, bench, inputs, range(10))
     app.note_overrun(3)
-    send_inputs(bench, 10, counters)
+    send_inputs(bench, 10, inputs)
     app.cycle(10 * P)
     sent = {m.arbitration_id: m for m in received(bench)}
     status = frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
     diag = frames.diag_from(DB["TVAL_DIAG"].decode(sent[0x104].data)[0])
     assert status.fault_overrun
     assert diag.overrun_count == 3 and diag.step_time_us == 1234 and diag.ess is None
-    send_inputs(bench, 11, counters)
+    send_inputs(bench, 11, inputs)
     app.cycle(11 * P)
     sent = {m.arbitration_id: m for m in received(bench)}
     assert not frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0]).fault_overrun
@@ -50,10 +50,10 @@ def test_overruns_and_step_time_reach_status_and_diag(buses):
 def test_three_overruns_in_a_row_keep_the_fault_set_until_the_recovery(buses):
     ecu_bus, bench = buses
     app = EcuApp(DB, default_config(), ecu_bus, SteppingClock())
-    counters: dict[str, int] = {}
+    inputs = input_transmitters()
 
     def cycle(k):
-        send_inputs(bench, k, counters)
+        send_inputs(bench, k, inputs)
         app.cycle(k * P)
         sent = {m.arbitration_id: m for m in received(bench)}
         return frames.status_from(DB["TVAL_STATUS"].decode(sent[0x101].data)[0])
