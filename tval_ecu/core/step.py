@@ -771,6 +771,7 @@ def ecu_step(
     decision, tval_state = _controller(r, est, state, params, degraded or tx_fault)
     if probe is not None:
         probe()
+    reinit_until, rejected_until, retro_until = _event_flags(state, est, t)
     blended = _blended(r.target, decision)
     torques, new_state = arbitrate(t, blended, r.sensors_ok, state, params, r.brake)
     new_state = replace(
@@ -785,8 +786,10 @@ def ecu_step(
         clean_run=clean_run,
         degraded=degraded,
         tx_flag_until_ns=tx_until,
+        reinit_flag_until_ns=reinit_until,
+        rejected_flag_until_ns=rejected_until,
+        retro_flag_until_ns=retro_until,
     )
-    new_state = _event_flags(new_state, est, t)
     estimate, safety, learning = _published(est, decision, r.sensors_ok)
     faults = _Faults(
         wheel_speeds=not r.inputs.wheel_speeds.valid,
@@ -811,19 +814,23 @@ def ecu_step(
     return outputs, new_state
 
 
-def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> EcuState:
-    """The estimator events' flags: each shows for :data:`EVENT_FLAG_NS` after the event."""
-    if est is None:
-        return state
-    until = t_ns + EVENT_FLAG_NS
-    return replace(
-        state,
-        reinit_flag_until_ns=until if est.reinitialised else state.reinit_flag_until_ns,
-        rejected_flag_until_ns=(
-            until if est.rejected_measurements else state.rejected_flag_until_ns
-        ),
-        retro_flag_until_ns=until if est.retro_reset else state.retro_flag_until_ns,
+def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> tuple[int, int, int]:
+    """Until when the estimator events' flags show, :data:`EVENT_FLAG_NS` after each.
+
+    Returns the ends for a re-initialisation, a rejected measurement and a retrogressive
+    reset.
+    """
+    reinit, rejected, retro = (
+        state.reinit_flag_until_ns,
+        state.rejected_flag_until_ns,
+        state.retro_flag_until_ns,
     )
+    if est is not None:
+        until = t_ns + EVENT_FLAG_NS
+        reinit = until if est.reinitialised else reinit
+        rejected = until if est.rejected_measurements else rejected
+        retro = until if est.retro_reset else retro
+    return reinit, rejected, retro
 
 
 @dataclass(frozen=True, slots=True)

@@ -227,9 +227,13 @@ class ParticleFilter:
     """The filter's computation (module docstring) for one model and one set of settings.
 
     It keeps nothing between calls: the state is the :class:`FilterState` value that
-    :meth:`initialise` and :meth:`step` take and return. (Its one mutable member is a
-    scratch generator per bit-generator kind, set from the state's ``rng_state`` at the
-    start of a call and read back at its end, so that no generator is built per cycle.)
+    :meth:`initialise` and :meth:`step` take and return. Its mutable members are scratch
+    space whose contents never outlive a call and are never part of what a call returns:
+    a generator per bit-generator kind (set from the state's ``rng_state`` at the start
+    of a call and read back at its end, so that no generator is built per cycle), and
+    the buffers of the prediction's per-particle outputs, the draws and the move's
+    decisions (so that a cycle allocates only the arrays it returns). One object serves
+    one caller at a time.
 
     Parameters
     ----------
@@ -250,6 +254,11 @@ class ParticleFilter:
         self._shrink_rows[PARAM_ROWS] = 1.0 - math.sqrt(1.0 - self.bandwidth * self.bandwidth)
         self._floor_sd = 1e-3 * (_BOX[:, 1] - _BOX[:, 0])
         self._scratch_rngs: dict[str, np.random.Generator] = {}
+        n = params.n_particles
+        self._pred = PredictOutput(np.empty(n), np.empty(n), np.empty(n))
+        self._normals = np.empty((N_DIMS, n), dtype=np.float32)
+        self._exponentials = np.empty(n, dtype=np.float32)
+        self._accepted = np.empty(n, dtype=np.bool_)
 
     def _generator(self, rng_state: Mapping[str, Any]) -> np.random.Generator:
         """The scratch generator of this state's kind, set to the state's position."""
@@ -347,11 +356,11 @@ class ParticleFilter:
 
     def _move(self, x: FloatArray, pending: _PendingMove, rng: np.random.Generator) -> int:
         """The previous step's move of its resampled cloud, in place; the accepted count."""
-        accepted = np.empty(x.shape[1], dtype=np.bool_)
         kernel = MoveKernel(pending.chol, pending.mean, self._shrink_rows)
         bounds = (_MOVE_LOW, _MOVE_HIGH)
-        move(x, pending.log_target, pending.target, bounds, kernel, rng, accepted)
-        return int(np.count_nonzero(accepted))
+        draws = (self._normals, self._exponentials)
+        move(x, pending.log_target, pending.target, bounds, kernel, rng, self._accepted, draws)
+        return int(np.count_nonzero(self._accepted))
 
     def step(
         self,
@@ -404,7 +413,7 @@ class ParticleFilter:
             self._reset(cloud, state.theta0)
             self._states_from(cloud.x, meas, rng, only_outside_box=False)
             gated = 0
-            pred = self.model.predict(cloud.x.copy(), *torques, fz_f, fz_r, 0.0)
+            pred = self.model.predict(cloud.x.copy(), *torques, fz_f, fz_r, 0.0, self._pred)
             ess = float(self.params.n_particles)
         moments = _Moments.of(cloud, pred, fz_f, fz_r)
         pending = None if lost else self._resample(cloud, ess, (ll, target), moments, rng)
@@ -450,10 +459,10 @@ class ParticleFilter:
         rng: np.random.Generator,
     ) -> PredictOutput:
         """Prediction (module docstring, step 2) in place, with the states' process noise."""
-        pred = self.model.predict(x, *torques_nm, *loads_n, dt_s)
+        pred = self.model.predict(x, *torques_nm, *loads_n, dt_s, self._pred)
         p = self.params
         if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
-            eps = standard_normal(rng, np.empty((N_STATES, x.shape[1]), dtype=np.float32))
+            eps = standard_normal(rng, self._normals[STATE_ROWS])
             _add_state_noise(x, eps, self._process_sd)
         return pred
 
