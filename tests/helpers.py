@@ -20,6 +20,8 @@ REPO = Path(__file__).resolve().parents[1]
 REFERENCE_TRACE = REPO / "tests" / "data" / "reference.log.gz"
 
 DB = load_database()
+#: The published figures' ranges of the packaged DBC, for steps run without an EcuApp.
+RANGES = frames.published_ranges(DB)
 #: The ECU's base period (ns).
 P = 10_000_000
 

@@ -135,9 +135,10 @@ def test_side_file_record_round_trips_tuning_and_policy():
     config = with_policy(default_config(), TvalPolicy.ALWAYS_ON)
     back = config_from_dict(config_to_dict(config), "record")
     assert back.step == config.step and back.spin_ns == config.spin_ns
-    # Every field that decides the outputs is in the record (derived ones are rebuilt).
+    # Every field that decides the outputs is in the record (derived ones are rebuilt,
+    # the published figures' ranges come from the DBC the ECU runs with).
     recorded = set(config_to_dict(config))
-    assert {f.name for f in dataclasses.fields(EcuParams) if f.init} <= recorded
+    assert {f.name for f in dataclasses.fields(EcuParams) if f.init} - {"ranges"} <= recorded
     assert {f.name for f in dataclasses.fields(EcuConfig)} - recorded == {
         "step",
         "dbc_path",

@@ -8,16 +8,19 @@ meet, so a renamed signal shows up here and nowhere else.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
+from types import MappingProxyType
 from typing import Any
 
-from tval_ecu.can.dbc import DecodedValue, SignalValue
+from tval_ecu.can.dbc import CanDatabase, DecodedValue, SignalValue
 from tval_ecu.core.messages import (
     SURFACE_STATES,
     DriverDemand,
     GnssSpeed,
     McuStatus,
     Mode,
+    PublishedRanges,
     RainLight,
+    Range,
     TorqueCommand,
     TvalDiag,
     TvalDiagEst,
@@ -201,6 +204,26 @@ _LEARNING_VALUES = (
     ("ENERGY_RATIO", "energy_ratio"),
     ("DCEE_INCREMENT", "dcee_increment_nm"),
 )
+
+
+def published_ranges(db: CanDatabase) -> PublishedRanges:
+    """The DBC's [minimum, maximum] of every published figure's signal, by field name.
+
+    ``TVAL_ESTIMATE``, ``TVAL_SAFETY`` and ``TVAL_LEARNING``'s values (the step clips
+    each figure to its range, :class:`~tval_ecu.core.messages.PublishedRanges`).
+    """
+
+    def ranges(message: str, values: tuple[tuple[str, str], ...]) -> Mapping[str, Range]:
+        signals = {s.name: s for s in db[message].spec.signals}
+        return MappingProxyType(
+            {field: (signals[sig].minimum, signals[sig].maximum) for sig, field in values}
+        )
+
+    return PublishedRanges(
+        estimate=ranges("TVAL_ESTIMATE", _ESTIMATE_VALUES),
+        safety=ranges("TVAL_SAFETY", (("V_CRIT", "v_crit_m_s"), *_SAFETY_VALUES)),
+        learning=ranges("TVAL_LEARNING", _LEARNING_VALUES),
+    )
 
 
 def _valid_and_values(

@@ -10,6 +10,7 @@ signal's SNA raw value.
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
@@ -230,6 +231,25 @@ class TvalLearning:
     def not_available(cls) -> TvalLearning:
         """Sent while no controller runs: invalid, every value SNA."""
         return cls(False, None, None, None, None)
+
+
+#: A signal's [minimum, maximum] in physical units.
+Range = tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class PublishedRanges:
+    """The ranges of the published figures' signals, by the messages' field names.
+
+    The DBC is their one source: the application reads them from it
+    (:func:`tval_ecu.can.frames.published_ranges`), and the step clips every figure of
+    :class:`TvalEstimate`, :class:`TvalSafety` (``v_crit_m_s``: its finite values) and
+    :class:`TvalLearning` to its signal's range, as a value outside it cannot be sent.
+    """
+
+    estimate: Mapping[str, Range]
+    safety: Mapping[str, Range]
+    learning: Mapping[str, Range]
 
 
 @dataclass(frozen=True, slots=True)

@@ -95,6 +95,7 @@ from tval_ecu.core.messages import (
     EcuInputs,
     EcuOutputs,
     Mode,
+    PublishedRanges,
     TorqueCommand,
     Torques,
     TvalDiag,
@@ -127,36 +128,6 @@ STOP_CONFIDENCE_Z = 1.645
 #: grip known"; the distance then saturates at the signal's maximum).
 STOP_MIN_FRICTION = 0.05
 
-#: Limits of the published figures: the DBC ranges of their signals, which
-#: :data:`PUBLISHED_SIGNAL_RANGES` names (``tests/tval_ecu/can/test_dbc.py`` checks them
-#: against the DBC).
-MU_MAX = 2.0
-PEAK_MU_MAX = 2.0
-PEAK_MU_STD_MAX = 0.5
-FMAX_REAR_STD_MAX_N = 5000.0
-STOP_DIST_MAX_M = 800.0
-K_US_LIMIT = 3.0
-V_CRIT_MAX_M_S = 150.0
-FMAX_REAR_MAX_N = 8000.0
-FMAX_STD_FINE_MAX_N = 655.0
-ENERGY_RATIO_MAX = 40.0
-DCEE_INCREMENT_MAX_NM = 100.0
-#: (message, signal) -> (minimum, maximum) the step clips that published figure to.
-PUBLISHED_SIGNAL_RANGES = {
-    ("TVAL_ESTIMATE", "MU_FRONT"): (-MU_MAX, MU_MAX),
-    ("TVAL_ESTIMATE", "MU_REAR"): (-MU_MAX, MU_MAX),
-    ("TVAL_ESTIMATE", "PEAK_MU"): (0.0, PEAK_MU_MAX),
-    ("TVAL_ESTIMATE", "PEAK_MU_STD"): (0.0, PEAK_MU_STD_MAX),
-    ("TVAL_ESTIMATE", "FMAX_REAR_STD"): (0.0, FMAX_REAR_STD_MAX_N),
-    ("TVAL_SAFETY", "V_CRIT"): (0.0, V_CRIT_MAX_M_S),
-    ("TVAL_SAFETY", "K_US"): (-K_US_LIMIT, K_US_LIMIT),
-    ("TVAL_SAFETY", "STOP_DIST_MIN"): (0.0, STOP_DIST_MAX_M),
-    ("TVAL_LEARNING", "FMAX_REAR"): (0.0, FMAX_REAR_MAX_N),
-    ("TVAL_LEARNING", "FMAX_REAR_STD_FINE"): (0.0, FMAX_STD_FINE_MAX_N),
-    ("TVAL_LEARNING", "ENERGY_RATIO"): (0.0, ENERGY_RATIO_MAX),
-    ("TVAL_LEARNING", "DCEE_INCREMENT"): (-DCEE_INCREMENT_MAX_NM, DCEE_INCREMENT_MAX_NM),
-}
-
 #: Modes in which TVAL may act (the others are start-up and the fallbacks).
 NORMAL_MODES = frozenset(
     {
@@ -183,6 +154,10 @@ class EcuParams:
     policy: TvalPolicy = TvalPolicy.REGULATED
     overrun_degrade_cycles: int = 3
     overrun_recover_cycles: int = 100
+    ranges: PublishedRanges | None = None
+    """The published figures' signal ranges, from the DBC
+    (:func:`tval_ecu.can.frames.published_ranges`): the application sets them from the
+    DBC it runs with; :func:`ecu_step` refuses to run without."""
     particle_filter: ParticleFilter = field(init=False, repr=False, compare=False)
     """The estimator's computation for this vehicle and these settings (derived; it
     holds no state between steps, :class:`~tval_ecu.core.estimator.filter.ParticleFilter`)."""
@@ -544,9 +519,9 @@ def _rain_state(inputs: EcuInputs) -> str | None:
 
 
 def _published(
-    est: Estimate | None, decision: TvalDecision | None, valid: bool
+    est: Estimate | None, decision: TvalDecision | None, valid: bool, ranges: PublishedRanges
 ) -> tuple[TvalEstimate, TvalSafety, TvalLearning]:
-    r"""Estimate, safety and learning figures, limited to their DBC ranges.
+    r"""Estimate, safety and learning figures, each clipped to its signal's DBC range.
 
     Minimum stopping distance at the estimated speed, braking at the lower confidence
     bound of the peak friction:
@@ -563,33 +538,34 @@ def _published(
             TvalSafety.not_available(),
             TvalLearning.not_available(),
         )
+    e, s, r = ranges.estimate, ranges.safety, ranges.learning
+    fmax_std_n = math.sqrt(est.fmax_rear_var_n2)
     estimate = TvalEstimate(
         valid=True,
-        mu_front=_clip(est.mu_front, -MU_MAX, MU_MAX),
-        mu_rear=_clip(est.mu_rear, -MU_MAX, MU_MAX),
-        peak_mu=_clip(est.peak_mu, 0.0, PEAK_MU_MAX),
-        peak_mu_std=_clip(est.peak_mu_std, 0.0, PEAK_MU_STD_MAX),
-        fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, FMAX_REAR_STD_MAX_N),
+        mu_front=_clip(est.mu_front, *e["mu_front"]),
+        mu_rear=_clip(est.mu_rear, *e["mu_rear"]),
+        peak_mu=_clip(est.peak_mu, *e["peak_mu"]),
+        peak_mu_std=_clip(est.peak_mu_std, *e["peak_mu_std"]),
+        fmax_rear_std_n=_clip(fmax_std_n, *e["fmax_rear_std_n"]),
     )
     d_low = max(est.peak_mu - STOP_CONFIDENCE_Z * est.peak_mu_std, STOP_MIN_FRICTION)
     speed = est.belief.speed_m_s
-    stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), 0.0, STOP_DIST_MAX_M)
+    stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), *s["stop_dist_min_m"])
     v_crit: float | None = None
     k_us: float | None = None
     learning = TvalLearning.not_available()
     if decision is not None:
-        k_us = _clip(decision.k_us, -K_US_LIMIT, K_US_LIMIT)
-        v_crit = (
-            math.inf if decision.k_us >= 0.0 else _clip(decision.v_crit_m_s, 0.0, V_CRIT_MAX_M_S)
-        )
+        k_us = _clip(decision.k_us, *s["k_us"])
+        v_crit = math.inf if decision.k_us >= 0.0 else _clip(decision.v_crit_m_s, *s["v_crit_m_s"])
         d = decision.dcee
-        ratio = d.s2_now_n2 / d.s2_pred_n2 if d.s2_pred_n2 > 0.0 else ENERGY_RATIO_MAX
+        ratio_range = r["energy_ratio"]
+        ratio = d.s2_now_n2 / d.s2_pred_n2 if d.s2_pred_n2 > 0.0 else ratio_range[1]
         learning = TvalLearning(
             valid=True,
-            fmax_rear_n=_clip(est.fmax_rear_mean_n, 0.0, FMAX_REAR_MAX_N),
-            fmax_rear_std_n=_clip(math.sqrt(est.fmax_rear_var_n2), 0.0, FMAX_STD_FINE_MAX_N),
-            energy_ratio=_clip(ratio, 0.0, ENERGY_RATIO_MAX),
-            dcee_increment_nm=_clip(d.increment_nm, -DCEE_INCREMENT_MAX_NM, DCEE_INCREMENT_MAX_NM),
+            fmax_rear_n=_clip(est.fmax_rear_mean_n, *r["fmax_rear_n"]),
+            fmax_rear_std_n=_clip(fmax_std_n, *r["fmax_rear_std_n"]),
+            energy_ratio=_clip(ratio, *ratio_range),
+            dcee_increment_nm=_clip(d.increment_nm, *r["dcee_increment_nm"]),
         )
     safety = TvalSafety(valid=True, v_crit_m_s=v_crit, k_us=k_us, stop_dist_min_m=stop)
     return estimate, safety, learning
@@ -760,6 +736,8 @@ def ecu_step(
     outputs, state
         What to send this cycle and the state for the next.
     """
+    if params.ranges is None:
+        raise ValueError("EcuParams.ranges: set it with tval_ecu.can.frames.published_ranges")
     r = _read(inputs, state, params)
     est, filter_state = _run_estimator(r.inputs, state, params, r.sensors_ok, r.applied)
     if probe is not None:
@@ -790,7 +768,7 @@ def ecu_step(
         rejected_flag_until_ns=rejected_until,
         retro_flag_until_ns=retro_until,
     )
-    estimate, safety, learning = _published(est, decision, r.sensors_ok)
+    estimate, safety, learning = _published(est, decision, r.sensors_ok, params.ranges)
     faults = _Faults(
         wheel_speeds=not r.inputs.wheel_speeds.valid,
         gnss=not r.gnss_ok,

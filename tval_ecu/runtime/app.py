@@ -20,6 +20,7 @@ separately with ``perf_counter_ns`` for the benchmark; it never reaches the bus.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -197,7 +198,10 @@ class EcuApp:
             if name not in self.monitor.by_name:
                 raise EcuSetupError(f"{name} does not list {ECU_NODE} as a receiver in {db.path}")
             self._rx[name] = self.monitor.by_name[name]
-        self.state = EcuState.initial(config.step)
+        #: The step's parameters: the configuration's, with the published figures' ranges
+        #: from this DBC.
+        self.params = dataclasses.replace(config.step, ranges=frames.published_ranges(db))
+        self.state = EcuState.initial(self.params)
         self.counters = EcuCounters()
         self.overrun_count = 0
         self._overrun_last = False
@@ -262,7 +266,7 @@ class EcuApp:
             stamps.set(2, w1)
         try:
             outputs, self.state = ecu_step(
-                inputs, self.state, self.config.step, None if stamps is None else stamps.mark
+                inputs, self.state, self.params, None if stamps is None else stamps.mark
             )
         except Exception:
             # A fault inside the step must not stop the ECU, and nothing computed by a

@@ -1,3 +1,4 @@
+import dataclasses
 import math
 from typing import Any
 
@@ -16,7 +17,7 @@ from tval_ecu.can.dbc import (
     load_database,
 )
 from tval_ecu.can.e2e import apply_e2e
-from tval_ecu.core.messages import SURFACE_STATES, Mode, TvalEstimate, TvalSafety
+from tval_ecu.core.messages import SURFACE_STATES, Mode, TvalEstimate, TvalLearning, TvalSafety
 
 DB = load_database()
 # Typed as Any: cantools returns a union of database kinds and of decode results.
@@ -86,17 +87,21 @@ def test_required_messages_signals_cycle_times_and_units():
         assert DB[name].spec.cycle_ns == 10_000_000
 
 
-def test_the_steps_limits_of_the_published_figures_are_the_dbcs_ranges():
-    from tval_ecu.core.step import PUBLISHED_SIGNAL_RANGES
-
-    published = {
-        (c.spec.name, s.name): (s.minimum, s.maximum)
-        for c in DB.sent_by("TVAL_ECU")
-        for s in c.spec.data_signals
-        if c.spec.name in ("TVAL_ESTIMATE", "TVAL_SAFETY", "TVAL_LEARNING")
-        and not s.name.endswith("_VALID")
+def test_the_published_ranges_are_the_dbcs_for_every_published_value():
+    ranges = frames.published_ranges(DB)
+    by_message = {
+        "TVAL_ESTIMATE": (ranges.estimate, TvalEstimate),
+        "TVAL_SAFETY": (ranges.safety, TvalSafety),
+        "TVAL_LEARNING": (ranges.learning, TvalLearning),
     }
-    assert published == PUBLISHED_SIGNAL_RANGES
+    for message, (table, cls) in by_message.items():
+        signals = DB[message].spec.data_signals
+        values = [s for s in signals if not s.name.endswith("_VALID")]
+        assert sorted(table.values()) == sorted((s.minimum, s.maximum) for s in values)
+        fields = {f.name for f in dataclasses.fields(cls)} - {"valid"}
+        assert set(table) == fields  # every published value has its range
+    assert ranges.safety["stop_dist_min_m"] == (0.0, 800.0)
+    assert ranges.estimate["mu_front"] == (-2.0, 2.0)
 
 
 def test_control_messages_carry_counter_and_crc_with_distinct_data_ids():

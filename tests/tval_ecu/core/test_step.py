@@ -5,7 +5,7 @@ import itertools
 import numpy as np
 import pytest
 
-from tests.helpers import wheel_omega
+from tests.helpers import RANGES, wheel_omega
 from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.core.controller.tval import TvalState
 from tval_ecu.core.messages import (
@@ -33,7 +33,9 @@ from tval_ecu.core.step import (
 from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
-PARAMS = EcuParams(vehicle=VEHICLE, fallback_hold_ns=50_000_000, fallback_ramp_nm_s=2000.0)
+PARAMS = EcuParams(
+    vehicle=VEHICLE, fallback_hold_ns=50_000_000, fallback_ramp_nm_s=2000.0, ranges=RANGES
+)
 P = PARAMS.period_ns
 RAMP = 20.0  # N m per 10 ms step at 2000 N m/s
 RATE = VEHICLE.max_torque_rate_nm_s * P / 1e9  # the motor: 200 N m per 10 ms step
@@ -275,6 +277,11 @@ def test_the_step_with_the_estimator_is_pure():
         seen["retro"] += out_a.status.est_retro_reset and k == 130
         state = a
     assert all(seen.values()), seen
+
+
+def test_the_step_refuses_to_run_without_the_dbcs_ranges():
+    with pytest.raises(ValueError, match="published_ranges"):
+        ecu_step(inputs(0), EcuState.without_estimator(), dataclasses.replace(PARAMS, ranges=None))
 
 
 def test_a_state_without_an_estimator_is_built_only_on_purpose():

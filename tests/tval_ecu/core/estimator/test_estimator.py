@@ -505,6 +505,7 @@ def test_holding_the_rear_wheel_at_its_peak_identifies_d_within_5_percent_in_hal
 
 
 def test_estimator_flags_reach_the_ecu_status():
+    from tests.helpers import RANGES
     from tval_ecu.core.messages import (
         DriverDemand,
         EcuInputs,
@@ -517,7 +518,7 @@ def test_estimator_flags_reach_the_ecu_status():
     )
     from tval_ecu.core.step import EcuParams, EcuState, ecu_step
 
-    params = EcuParams(vehicle=VEHICLE, estimator=EstimatorParams(n_particles=500))
+    params = EcuParams(vehicle=VEHICLE, estimator=EstimatorParams(n_particles=500), ranges=RANGES)
     state = EcuState.initial(params)
     ok = RxStatus.OK
 
@@ -534,6 +535,7 @@ def test_estimator_flags_reach_the_ecu_status():
 
     out, state = ecu_step(inputs(0), state, params)
     assert not out.estimate.valid and out.status.fault_estimator  # initialised this cycle
+    initialised = state
     out, state = ecu_step(inputs(1), state, params)
     assert out.estimate.valid and not out.status.fault_estimator
     # The stability figures of the TVAL action: free-rolling car, understeering.
@@ -545,6 +547,11 @@ def test_estimator_flags_reach_the_ecu_status():
     assert out.safety.stop_dist_min_m == pytest.approx(
         min(20.0**2 / (2 * 9.81 * max(d_low, 0.05)), 800.0), rel=0.01
     )
+    # The ranges are the DBC's, given with the parameters: a DBC whose STOP_DIST_MIN ends
+    # at 10 m has the figure clipped there.
+    safety = {**RANGES.safety, "stop_dist_min_m": (0.0, 10.0)}
+    narrow = dataclasses.replace(params, ranges=dataclasses.replace(RANGES, safety=safety))
+    assert ecu_step(inputs(1), initialised, narrow)[0].safety.stop_dist_min_m == 10.0
     # FL reads 20 rad/s low: a change a wheel can make in 10 ms (so the plausibility check
     # passes it) but far outside the filter's predictive spread (gated).
     out, state = ecu_step(inputs(2, fl=20.0 / R - 20.0), state, params)
