@@ -7,10 +7,12 @@ Two settings of the ECU's cycle belong to the process, not to any object in it:
 - numpy's BLAS on one thread (:func:`~tval_ecu.runtime.threads.single_threaded_blas`),
   without which the outputs at more than 10,000 particles depend on the machine's cores.
 
-The programs call :func:`prepare_process` once, before they build an
+The programs call :func:`prepare_process` before they build an
 :class:`~tval_ecu.runtime.app.EcuApp`: ``tval-ecu`` (its real-time run and ``timing``),
-the bench wherever it builds one (:class:`sim_bench.bus_link.BusLink` for ``tval-bench
-run`` and the campaign's workers, :func:`sim_bench.replay.replay`), and the tests.
+the runners that build one (:func:`~tval_ecu.runtime.realtime.run_ecu_realtime`,
+:func:`~tval_ecu.runtime.timing.run_timing`), the bench wherever it builds one
+(:class:`sim_bench.bus_link.BusLink` for ``tval-bench run`` and the campaign's workers,
+:func:`sim_bench.replay.replay`), and the tests. Later calls change nothing.
 :class:`~tval_ecu.runtime.app.EcuApp` itself sets nothing outside itself; it only
 checks that the process was prepared (:func:`check_prepared`).
 

@@ -16,6 +16,7 @@ from tval_ecu.can.dbc import CanDatabase
 from tval_ecu.config import EcuConfig
 from tval_ecu.runtime.app import EcuApp, EcuCounters
 from tval_ecu.runtime.clock import MonotonicClock
+from tval_ecu.runtime.process import prepare_process
 from tval_ecu.runtime.scheduler import LoopStats, run_fixed_rate
 
 
@@ -56,6 +57,7 @@ def run_ecu_realtime(
     tval_ecu.can.bus.BusOpenError
         The bus cannot be opened.
     """
+    prepare_process()  # the process an ECU runs in (idempotent)
     clock = MonotonicClock(config.spin_ns)
     bus = open_bus(interface, channel)
     try:

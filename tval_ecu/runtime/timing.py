@@ -53,6 +53,7 @@ from tval_ecu.config import EcuConfig
 from tval_ecu.runtime.app import STAGES, EcuApp, StageStamps
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 from tval_ecu.runtime.feed import InputFeeder
+from tval_ecu.runtime.process import prepare_process
 from tval_ecu.runtime.scheduler import run_fixed_rate
 
 #: The built-in trace: ECU input frames of eudc-mixed (seed 1), 0-100 s.
@@ -149,6 +150,7 @@ def run_timing(
             f"the trace covers {available} cycles of {period / 1e6:g} ms: not more than the "
             f"{warmup} warm-up cycles"
         )
+    prepare_process()  # the process an ECU runs in (idempotent)
     feeder = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
     ecu_bus = can.Bus(interface="virtual", channel="tval-timing", preserve_timestamps=True)
     sim_clock = SimulatedClock(start_ns)
