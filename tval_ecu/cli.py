@@ -41,7 +41,6 @@ from tval_ecu.config import (
 from tval_ecu.core.prior import PRIOR_BOX
 from tval_ecu.core.vehicle import VehicleConfigError
 from tval_ecu.runtime.app import EcuSetupError, check_torque_limits
-from tval_ecu.runtime.process import prepare_process
 from tval_ecu.runtime.realtime import run_ecu_realtime
 from tval_ecu.runtime.timing import (
     DEFAULT_WARMUP,
@@ -154,7 +153,6 @@ def _timing(args: argparse.Namespace) -> int:
         trace = read_trace(trace_path, db, max_gap_s=args.max_gap_s)
         if trace.skipped_lines:
             print(f"tval-ecu: warning: {skipped_text(trace)}", file=sys.stderr)
-        prepare_process()
         results = [
             run_timing(db, config, trace, args.cycles, args.warmup, args.realtime)
             for _ in range(args.repeat)
@@ -251,7 +249,6 @@ def _main(argv: Sequence[str] | None) -> int:
         print(f"tval-ecu: error: {exc}", file=sys.stderr)
         return 2
 
-    prepare_process()
     stop = threading.Event()
 
     def _running() -> None:

@@ -161,6 +161,8 @@ class EcuParams:
     particle_filter: ParticleFilter = field(init=False, repr=False, compare=False)
     """The estimator's computation for this vehicle and these settings (derived; it
     holds no state between steps, :class:`~tval_ecu.core.estimator.filter.ParticleFilter`)."""
+    tval_setup: TvalSetup = field(init=False, repr=False, compare=False)
+    """What the controller runs with (derived: model, tuning, policy, period, noise)."""
 
     def __post_init__(self) -> None:
         if self.period_ns <= 0:
@@ -174,6 +176,14 @@ class EcuParams:
             raise ValueError(f"fallback_ramp_nm_s = {self.fallback_ramp_nm_s} must be > 0")
         model = LongitudinalModel(self.vehicle)
         object.__setattr__(self, "particle_filter", ParticleFilter(model, self.estimator))
+        setup = TvalSetup(
+            model,
+            self.tuning,
+            self.policy,
+            self.period_ns,
+            self.estimator.wheel_speed_variance_rad2_s2,
+        )
+        object.__setattr__(self, "tval_setup", setup)
 
 
 @dataclass(frozen=True, slots=True)
@@ -651,14 +661,7 @@ def _controller(
         allowed=allowed,
         degraded=held_off,
     )
-    setup = TvalSetup(
-        model,
-        params.tuning,
-        params.policy,
-        params.period_ns,
-        params.estimator.wheel_speed_variance_rad2_s2,
-    )
-    return tval_step(est.belief, tval_input, tval_state, setup)
+    return tval_step(est.belief, tval_input, tval_state, params.tval_setup)
 
 
 def _overrun_policy(overrun: bool, state: EcuState, params: EcuParams) -> tuple[int, int, bool]:
