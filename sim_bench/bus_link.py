@@ -40,7 +40,14 @@ from sim_bench.sensors import period_ns_from_rate
 from tval_ecu.can.bus import DEFAULT_CHANNEL, DEFAULT_INTERFACE, drain, open_bus
 from tval_ecu.can.dbc import CanDatabase
 from tval_ecu.config import EcuConfig, default_config
-from tval_ecu.core.messages import TvalEstimate, TvalLearning, TvalSafety, TvalStatus
+from tval_ecu.core.messages import (
+    TvalBounds,
+    TvalDiagBelief,
+    TvalEstimate,
+    TvalLearning,
+    TvalSafety,
+    TvalStatus,
+)
 from tval_ecu.runtime.app import EcuApp
 from tval_ecu.runtime.clock import MonotonicClock, SimulatedClock
 from tval_ecu.runtime.process import prepare_process
@@ -102,6 +109,9 @@ class TickOutputs:
     safety: TvalSafety
     status: TvalStatus | None
     learning: TvalLearning
+    bounds: TvalBounds
+    diag_belief: TvalDiagBelief | None
+    """The last accepted ``TVAL_DIAG_BELIEF`` (None: none yet)."""
 
 
 #: Longest wait for a real-time ECU thread to boot (its JIT cache loading; minutes only
@@ -329,7 +339,17 @@ class BusLink:
         est, saf = self.mcu.estimate()
         status = self.mcu.status()
         mode = -1 if status is None else int(status.mode)
-        return TickOutputs(torque, self.mcu.fallback, mode, est, saf, status, self.mcu.learning())
+        return TickOutputs(
+            torque_nm=torque,
+            mcu_fallback=self.mcu.fallback,
+            ecu_mode=mode,
+            estimate=est,
+            safety=saf,
+            status=status,
+            learning=self.mcu.learning(),
+            bounds=self.mcu.bounds(),
+            diag_belief=self.mcu.diag_belief(),
+        )
 
     # -- figures ------------------------------------------------------------------------
 

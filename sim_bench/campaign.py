@@ -69,6 +69,7 @@ import pyarrow as pa
 import pyarrow.csv as pa_csv
 import pyarrow.parquet as pq
 
+from sim_bench.learning import COVERAGE_Z
 from sim_bench.report import SummaryError, read_summary, write_report
 from sim_bench.scenario import (
     MAX_SEED,
@@ -124,6 +125,26 @@ RUN_COLUMNS: Final[tuple[tuple[str, pa.DataType], ...]] = (
     ("accel_error_active_rms_m_s2", pa.float64()),
     ("accel_error_active_peak_m_s2", pa.float64()),
     ("identified_after_full_median_s", pa.float64()),
+    # The belief's calibration, bounds and change detection (sim_bench/learning.py; null
+    # where the run's summary has no such figure): the interval coverage at the ends of
+    # the cycles reaching w1 = 1; over the moving time, the true D below the published
+    # 5 % quantile, within the 5 % to 95 % quantiles, the belief flagged at the prior
+    # box's edge, the road's Magic Formula outside the prior box (%); the moving time
+    # itself (s); the silent road changes, those missed and the median delay of their
+    # detection (missed ones infinite: null if the median is); the false alarms, and per
+    # 1,000 s of moving time; the detections attributed to sensor-visible changes.
+    *((f"coverage_{name}_cycle_end_pct", pa.float64()) for name in COVERAGE_Z),
+    ("d_below_p05_pct", pa.float64()),
+    ("quantile_90_coverage_pct", pa.float64()),
+    ("prior_edge_pct", pa.float64()),
+    ("truth_outside_prior_pct", pa.float64()),
+    ("moving_time_s", pa.float64()),
+    ("silent_changes", pa.int64()),
+    ("silent_changes_missed", pa.int64()),
+    ("silent_change_delay_median_s", pa.float64()),
+    ("change_false_alarms", pa.int64()),
+    ("change_false_alarms_per_1000_s", pa.float64()),
+    ("visible_change_detections", pa.int64()),
     ("ecu_step_errors", pa.int64()),
     ("frames_lost", pa.int64()),
     ("tval_package", pa.string()),
@@ -142,6 +163,8 @@ _CYCLE_VALUES: Final = (
     ("identified_after_full_s", "identified_after_full_s"),
     ("stop_dist_published_m", "stop_dist_min_end_m"),
     ("stop_dist_true_m", "stop_dist_true_end_m"),
+    ("d_p05", "d_p05_end"),
+    ("d_p95", "d_p95_end"),
 )
 #: Columns of ``cycles.parquet``.
 CYCLE_COLUMNS: Final[tuple[tuple[str, pa.DataType], ...]] = (
@@ -687,6 +710,10 @@ def _num(x: Any) -> float | None:
     return float(x) if isinstance(x, int | float) and math.isfinite(x) else None
 
 
+def _int(x: Any) -> int | None:
+    return x if isinstance(x, int) and not isinstance(x, bool) else None
+
+
 def run_row(job: RunJob, outcome: dict[str, Any] | None) -> dict[str, Any]:
     """One row of ``campaign.parquet`` (:data:`RUN_COLUMNS`)."""
     row: dict[str, Any] = {name: None for name, _ in RUN_COLUMNS}
@@ -742,6 +769,17 @@ def run_row(job: RunJob, outcome: dict[str, Any] | None) -> dict[str, Any]:
         accel_error_active_rms_m_s2=_num(acc.get("rms")),
         accel_error_active_peak_m_s2=_num(acc.get("peak")),
         identified_after_full_median_s=_num(tval.get("identified_after_full_median_s")),
+        d_below_p05_pct=_num(tval.get("d_below_p05_pct")),
+        quantile_90_coverage_pct=_num(tval.get("d_quantile_90_coverage_pct")),
+        prior_edge_pct=_num(tval.get("prior_edge_pct")),
+        truth_outside_prior_pct=_num(tval.get("truth_outside_prior_pct")),
+        moving_time_s=_num(tval.get("moving_time_s")),
+        silent_changes=_int(tval.get("silent_change_count")),
+        silent_changes_missed=_int(tval.get("silent_change_missed_count")),
+        silent_change_delay_median_s=_num(tval.get("silent_change_delay_median_s")),
+        change_false_alarms=_int(tval.get("change_false_alarm_count")),
+        change_false_alarms_per_1000_s=_num(tval.get("change_false_alarms_per_1000_s")),
+        visible_change_detections=_int(tval.get("visible_change_detection_count")),
         ecu_step_errors=bus.get("ecu_step_errors"),
         frames_lost=bus.get("frames_lost"),
         tval_package=version.get("package"),
@@ -749,6 +787,9 @@ def run_row(job: RunJob, outcome: dict[str, Any] | None) -> dict[str, Any]:
     )
     for surface in TABLE_SURFACES:
         row[f"d_error_{surface}_pct"] = _num(by_surface.get(surface))
+    cover_end = tval.get("d_interval_coverage_cycle_end_pct") or {}
+    for name in COVERAGE_Z:
+        row[f"coverage_{name}_cycle_end_pct"] = _num(cover_end.get(name))
     return row
 
 

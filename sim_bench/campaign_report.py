@@ -11,6 +11,18 @@ report shows, over every run that completed:
   those intervals over their moving time.
 - **Stopping distance**: how often the published ``STOP_DIST_MIN`` is below the ideal
   :math:`v^2/(2 g D)`, over each run's moving time and at the cycle ends.
+- **Conservative bounds**: the share of each run's moving time with the true D below
+  the published 5 % quantile (at most 5 % for a calibrated quantile) and within the
+  5 % to 95 % quantiles (about 90 %), with the belief flagged at the prior box's edge and
+  with the road outside the prior box (means and ranges over the runs); at the cycle
+  ends, how often D is below the 5 % quantile.
+- **Change detection** (silent changes: the rain sensor's state unchanged, D by 25 % or
+  more): the silent changes detected of all; the median over runs of each run's median
+  detection delay, a run with a median over missed changes counting as infinite
+  ("missed"), as its changes are not in the tables; the false alarms per 1,000 s of
+  moving time, pooled (all false alarms over all moving time); the detections at
+  sensor-visible changes. Targets: a median delay of at most 2 s, at most one false alarm
+  per 1,000 s.
 - **Power**: each ``regulated`` or ``always_on`` run's mean power over the ``passive``
   run of the same scenario file and seed, where both ran.
 
@@ -65,6 +77,8 @@ def write_campaign_report(out: Path, plots: bool = True) -> list[Path]:
         lines += _d_error_section(full)
         lines += _calibration_section(full, ok)
         lines += _stop_section(full, ok)
+        lines += _bounds_section(full, ok)
+        lines += _change_section(ok)
         lines += _ident_section(full)
         if plots and full:
             figs = _figures(full, out, policy)
@@ -116,8 +130,9 @@ def _scenario_section(full: list[dict[str, Any]], ok: list[dict[str, Any]]) -> l
         "",
         "| scenario | runs | cycles at full weight | within 5 % | median / largest abs D "
         "error (%) | mean z^2 at cycle ends | 90 % coverage, mean (%) | STOP_DIST_MIN "
-        "optimistic, mean (%) |",
-        "|---|---|---|---|---|---|---|---|",
+        "optimistic, mean (%) | 90 % coverage at cycle ends (%) | D below p05, mean (%) "
+        "| false alarms per 1000 s | median detection delay (s) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in sorted({r["scenario"] for r in ok}):
         runs = [r for r in ok if r["scenario"] == name]
@@ -133,8 +148,114 @@ def _scenario_section(full: list[dict[str, Any]], ok: list[dict[str, Any]]) -> l
             f"{_f(_pct(errs, 50))} / {_f(max(errs) if errs else None)} | "
             f"{_f(float(np.mean(z)) if z else None)} | "
             f"{_f(float(np.mean(cover)) if cover else None, 0)} | "
-            f"{_f(float(np.mean(stop)) if stop else None, 1)} |"
+            f"{_f(float(np.mean(stop)) if stop else None, 1)} | "
+            f"{_f(cycle_end_coverage_pct(cyc, '90'), 0)} | "
+            f"{_f(_mean(runs, 'd_below_p05_pct'), 1)} | "
+            f"{_f(false_alarms_per_1000_s(runs))} | {_delay(runs)} |"
         )
+    return [*lines, ""]
+
+
+def _mean(runs: list[dict[str, Any]], column: str) -> float | None:
+    values = [r[column] for r in runs if r.get(column) is not None]
+    return float(np.mean(values)) if values else None
+
+
+def _mean_range(runs: list[dict[str, Any]], column: str, digits: int = 1) -> str:
+    """``mean (min-max) %`` of a column over the runs that have it, "-" if none has."""
+    values = [r[column] for r in runs if r.get(column) is not None]
+    if not values:
+        return "-"
+    return (
+        f"{_f(float(np.mean(values)), digits)} ({_f(min(values), digits)}-"
+        f"{_f(max(values), digits)}) %"
+    )
+
+
+def cycle_end_coverage_pct(cycles: list[dict[str, Any]], name: str) -> float | None:
+    """Share (%) of the cycles with a D std at their end whose error is within the interval.
+
+    ``name`` is the interval's (``COVERAGE_Z``): ``|d_error_over_std| <= z``.
+    """
+    z = [abs(c["d_error_over_std"]) for c in cycles if c["d_error_over_std"] is not None]
+    return 100.0 * sum(1 for x in z if x <= COVERAGE_Z[name]) / len(z) if z else None
+
+
+def false_alarms_per_1000_s(runs: list[dict[str, Any]]) -> float | None:
+    """All false alarms of the runs per 1,000 s of all their moving time (pooled)."""
+    pairs = [
+        (r["change_false_alarms"], r["moving_time_s"])
+        for r in runs
+        if r.get("change_false_alarms") is not None and r.get("moving_time_s") is not None
+    ]
+    moving = sum(m for _, m in pairs)
+    return 1000.0 * sum(n for n, _ in pairs) / moving if moving > 0 else None
+
+
+def median_delay_s(runs: list[dict[str, Any]]) -> float | None:
+    """Median over the runs with silent changes of each run's median detection delay.
+
+    A run whose median is undefined while it has silent changes (its median is over
+    missed ones) counts as infinite; None where no run has a silent change.
+    """
+    delays = [
+        math.inf if r["silent_change_delay_median_s"] is None else r["silent_change_delay_median_s"]
+        for r in runs
+        if (r.get("silent_changes") or 0) > 0 and r.get("silent_changes_missed") is not None
+    ]
+    return float(np.median(delays)) if delays else None
+
+
+def _delay(runs: list[dict[str, Any]]) -> str:
+    median = median_delay_s(runs)
+    return "missed" if median is not None and math.isinf(median) else _f(median)
+
+
+def _bounds_section(full: list[dict[str, Any]], ok: list[dict[str, Any]]) -> list[str]:
+    lines = ["### Conservative bounds and the prior box", ""]
+    if any(r.get("d_below_p05_pct") is not None for r in ok):
+        lines.append(
+            "Share of each run's moving time, mean (range) over the runs: D below the "
+            f"published 5 % quantile {_mean_range(ok, 'd_below_p05_pct')} (at most 5 %); "
+            f"D within the 5 % to 95 % quantiles {_mean_range(ok, 'quantile_90_coverage_pct')} "
+            "(about 90 %)."
+        )
+    lines.append(
+        f"Belief flagged at the prior box's edge {_mean_range(ok, 'prior_edge_pct')} of the "
+        f"moving time; the road outside the prior box {_mean_range(ok, 'truth_outside_prior_pct')}."
+    )
+    ends = [c["d_true"] < c["d_p05"] for c in full if c.get("d_p05") is not None]
+    if ends:
+        lines.append(
+            f"At the cycle ends: D below the 5 % quantile at {sum(ends)} of {len(ends)} "
+            f"({100.0 * sum(ends) / len(ends):.0f} %)."
+        )
+    cover = [cycle_end_coverage_pct(full, name) for name in COVERAGE_Z]
+    if cover[0] is not None:
+        lines.append(
+            "D inside its 68 / 90 / 95 % interval at the cycle ends: "
+            + " / ".join(_f(c, 0) for c in cover)
+            + " %."
+        )
+    return [*lines, ""]
+
+
+def _change_section(ok: list[dict[str, Any]]) -> list[str]:
+    # Runs that recorded the detection flag (missed counts) and knew the sensor's states.
+    runs = [r for r in ok if r.get("silent_changes_missed") is not None]
+    lines = ["### Detection of road changes the rain sensor does not see", ""]
+    if not runs:
+        return [*lines, "No run recorded the change detection.", ""]
+    silent = sum(r["silent_changes"] for r in runs)
+    missed = sum(r["silent_changes_missed"] for r in runs)
+    alarms = [r["change_false_alarms"] for r in runs if r["change_false_alarms"] is not None]
+    visible = sum(r["visible_change_detections"] or 0 for r in runs)
+    lines.append(
+        f"Silent changes detected: {silent - missed} of {silent} over {len(runs)} runs; "
+        f"median detection delay (median of the runs' medians) {_delay(runs)} s (at most "
+        f"2 s); {sum(alarms)} false alarms, {_f(false_alarms_per_1000_s(runs))} per 1,000 s "
+        f"of moving time (at most 1); {visible} detections at sensor-visible changes."
+    )
     return [*lines, ""]
 
 

@@ -290,7 +290,7 @@ def format_table(rows: Sequence[dict[str, Any]]) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the whole matrix and print its table (module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m sim_bench.fault_matrix")
-    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--particles", type=int, default=2000)
     parser.add_argument("--out", type=Path, default=Path("out/fault-matrix"))
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--kinds", nargs="*", default=list(CASES), choices=list(CASES))

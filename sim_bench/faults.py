@@ -80,6 +80,8 @@ ECU_MESSAGES: Final = (
     "TVAL_DIAG",
     "TVAL_DIAG_EST",
     "TVAL_LEARNING",
+    "TVAL_BOUNDS",
+    "TVAL_DIAG_BELIEF",
 )
 WHEELS: Final = ("FL", "FR", "RL", "RR")
 

@@ -37,6 +37,8 @@ from tval_ecu.core.messages import (
     McuStatus,
     RainLight,
     RxStatus,
+    TvalBounds,
+    TvalDiagBelief,
     TvalEstimate,
     TvalLearning,
     TvalSafety,
@@ -177,6 +179,8 @@ class MotorController:
         self._estimate = self.monitor.by_name["TVAL_ESTIMATE"]
         self._safety = self.monitor.by_name["TVAL_SAFETY"]
         self._learning = self.monitor.by_name["TVAL_LEARNING"]
+        self._bounds = self.monitor.by_name["TVAL_BOUNDS"]
+        self._diag_belief = self.monitor.by_name["TVAL_DIAG_BELIEF"]
         self.tx = TxNode(db["MCU_STATUS"])
         self.fallback = True
         self.fallback_ticks = 0
@@ -230,6 +234,15 @@ class MotorController:
         """Last accepted ``TVAL_LEARNING`` (not available before)."""
         msg = self._learning.decoded(frames.learning_from)
         return TvalLearning.not_available() if msg is None else msg
+
+    def bounds(self) -> TvalBounds:
+        """Last accepted ``TVAL_BOUNDS`` (not available before)."""
+        msg = self._bounds.decoded(frames.bounds_from)
+        return TvalBounds.not_available() if msg is None else msg
+
+    def diag_belief(self) -> TvalDiagBelief | None:
+        """Last accepted ``TVAL_DIAG_BELIEF`` (None: none yet)."""
+        return self._diag_belief.decoded(frames.diag_belief_from)
 
     def estimate(self) -> tuple[TvalEstimate, TvalSafety]:
         """Last accepted ``TVAL_ESTIMATE`` and ``TVAL_SAFETY`` (not available before)."""

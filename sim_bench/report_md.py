@@ -10,6 +10,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+from sim_bench.learning import CHANGE_MATCH_S, MOVING_SPEED_M_S, SILENT_CHANGE_FRACTION
+
 #: The paper's figures, as its text states them (sec. 6).
 PAPER = {
     "d_error": "about 5 % (snow at 65 s: D = 0.284, error 0.016)",
@@ -240,6 +242,131 @@ def _comparison(table: dict[str, Any]) -> list[str]:
     return _table(header, rows)
 
 
+#: Targets of the belief section (issue 28), as the report quotes them.
+BELIEF_TARGETS = {
+    "coverage": "68 / 90 / 95",
+    "below_p05": "at most 5 (about 5 if calibrated)",
+    "quantile_90": "about 90",
+    "silent_detected": "all",
+    "delay_median_s": "at most 2",
+    "false_alarms_per_1000_s": "at most 1",
+}
+
+
+def _delay_median(tval: dict[str, Any]) -> str:
+    """The median detection delay: a number, "missed" if infinite, "-" if undefined."""
+    median = tval.get("silent_change_delay_median_s")
+    if median is None and (tval.get("silent_change_missed_count") or 0) > 0:
+        return "missed"
+    return fmt(median)
+
+
+def _belief(tval: dict[str, Any]) -> list[str]:
+    """The belief's calibration, conservative bounds and change detection (learning.py)."""
+    cover = tval.get("d_interval_coverage_cycle_end_pct") or {}
+    n_end = tval.get("d_interval_coverage_cycle_end_count")
+    silent = tval.get("silent_change_count")
+    missed = tval.get("silent_change_missed_count")
+    detected = None if silent is None or missed is None else silent - missed
+    rows = [
+        [
+            "D within its 68 / 90 / 95 % interval at the ends of the cycles reaching w1 = 1 (%)",
+            BELIEF_TARGETS["coverage"],
+            " / ".join(fmt(cover.get(k), 1) for k in ("68", "90", "95"))
+            + (f" ({n_end} cycles)" if n_end is not None else ""),
+        ],
+        [
+            f"D below its published 5 % quantile, share of the time above {MOVING_SPEED_M_S:g}"
+            " m/s (%)",
+            BELIEF_TARGETS["below_p05"],
+            fmt(tval.get("d_below_p05_pct"), 1),
+        ],
+        [
+            "D within its published 5 % to 95 % quantiles, share of that time (%)",
+            BELIEF_TARGETS["quantile_90"],
+            fmt(tval.get("d_quantile_90_coverage_pct"), 1),
+        ],
+        [
+            "belief flagged at the prior box's edge, share of that time (%)",
+            "-",
+            fmt(tval.get("prior_edge_pct"), 1),
+        ],
+        [
+            "road's Magic Formula outside the prior box, share of that time (%)",
+            "-",
+            fmt(tval.get("truth_outside_prior_pct"), 1),
+        ],
+        [
+            "silent road changes: detected / all",
+            BELIEF_TARGETS["silent_detected"],
+            f"{fmt(detected)} / {fmt(silent)}",
+        ],
+        [
+            "detection delay after a silent change, median, missed ones infinite (s)",
+            BELIEF_TARGETS["delay_median_s"],
+            _delay_median(tval),
+        ],
+        [
+            "false alarms (detections not attributed to a road change)",
+            "-",
+            fmt(tval.get("change_false_alarm_count")),
+        ],
+        [
+            f"false alarms per 1,000 s above {MOVING_SPEED_M_S:g} m/s",
+            BELIEF_TARGETS["false_alarms_per_1000_s"],
+            fmt(tval.get("change_false_alarms_per_1000_s")),
+        ],
+        [
+            "detections attributed to sensor-visible / minor road changes",
+            "-",
+            f"{fmt(tval.get('visible_change_detection_count'))} / "
+            f"{fmt(tval.get('minor_change_detection_count'))}",
+        ],
+    ]
+    lines = [
+        f"Over the time above {MOVING_SPEED_M_S:g} m/s where the ECU published the figure "
+        "(definitions: `sim_bench/learning.py`). A silent change keeps the rain sensor's "
+        f"state and changes D by {100 * SILENT_CHANGE_FRACTION:g} % or more; a detection "
+        "(EST_CHANGE_DETECTED rising) goes to the latest road change before it if that is "
+        f"less than {CHANGE_MATCH_S:g} s earlier and has none yet, else it is a false alarm.",
+        "",
+        *_table(["figure", "target", "this run"], rows),
+    ]
+    changes = tval.get("surface_change_detection") or []
+    if changes:
+        change_rows = [
+            [
+                fmt(c["t_change_s"]),
+                f"{c['surface_from']} -> {c['surface_to']}",
+                f"{fmt(c['d_from'], 3)} -> {fmt(c['d_to'], 3)}",
+                fmt(c["d_change_pct"], 1),
+                f"{fmt(c['rain_sensor_from'])} -> {fmt(c['rain_sensor_to'])}",
+                fmt(c["kind"]),
+                fmt(c["t_detected_s"]),
+                (
+                    "missed"
+                    if c["delay_s"] is None
+                    and c["kind"] == "silent"
+                    and tval.get("change_detection_count") is not None
+                    else fmt(c["delay_s"])
+                ),
+            ]
+            for c in changes
+        ]
+        header = [
+            "change (s)",
+            "surface",
+            "D",
+            "D change (%)",
+            "rain sensor",
+            "kind",
+            "detected (s)",
+            "delay (s)",
+        ]
+        lines += _table(header, change_rows)
+    return lines
+
+
 def _cycles(tval: dict[str, Any]) -> list[str]:
     rows = [
         [
@@ -351,6 +478,7 @@ def render_report(
         ]
     tval = summary.get("tval")
     if tval is not None:
+        lines += ["## Belief: calibration, bounds and change detection", "", *_belief(tval)]
         lines += ["## Learning cycles", "", *_cycles(tval)]
         lines += ["## Stability inhibitions", "", *_spans(tval)]
     if figures:

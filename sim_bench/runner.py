@@ -60,6 +60,8 @@ ESTIMATE_KEYS = (
     "est_fmax_rear_std_fine_n",
     "est_energy_ratio",
     "est_dcee_increment_nm",
+    "est_peak_mu_p05",
+    "est_peak_mu_p95",
 )
 
 #: The ECU's TVAL_STATUS flags as the bench received them (0/1; NaN before the first).
@@ -83,11 +85,16 @@ STATUS_FLAG_KEYS = tuple(
         "fault_mcu",
         "brake_override",
         "fault_tx",
+        "est_prior_edge",
+        "est_change_detected",
     )
 )
 #: The ECU's TVAL_STATUS as the bench received it (blend weight and flags; NaN before
 #: the first frame).
 STATUS_KEYS = ("ecu_blend_weight", *STATUS_FLAG_KEYS)
+#: The ECU's TVAL_DIAG_BELIEF counts since its start as the bench received them (NaN
+#: before the first frame).
+DIAG_BELIEF_KEYS = ("ecu_prior_edge_count", "ecu_change_detect_count")
 
 
 @dataclass(frozen=True, slots=True)
@@ -240,8 +247,12 @@ def run_on_bus(
 
 
 def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -> None:
-    """Store what TVAL_ESTIMATE, TVAL_SAFETY, TVAL_LEARNING and TVAL_STATUS said at ``k``."""
-    est, saf, lrn = tick.estimate, tick.safety, tick.learning
+    """Store what the ECU's figures and its TVAL_STATUS said at ``k``.
+
+    ``TVAL_ESTIMATE``, ``TVAL_SAFETY``, ``TVAL_LEARNING``, ``TVAL_BOUNDS`` (NaN while not
+    valid), ``TVAL_STATUS`` and ``TVAL_DIAG_BELIEF``'s counts (NaN before the first).
+    """
+    est, saf, lrn, bnd = tick.estimate, tick.safety, tick.learning, tick.bounds
     groups = (
         (
             est.valid,
@@ -270,6 +281,13 @@ def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -
                 ("est_dcee_increment_nm", lrn.dcee_increment_nm),
             ),
         ),
+        (
+            bnd.valid,
+            (
+                ("est_peak_mu_p05", bnd.peak_mu_p05),
+                ("est_peak_mu_p95", bnd.peak_mu_p95),
+            ),
+        ),
     )
     for valid, pairs in groups:
         if valid:
@@ -281,6 +299,10 @@ def _record_ecu_figures(rec: dict[str, FloatArray], k: int, tick: TickOutputs) -
         rec["ecu_blend_weight"][k] = st.blend_weight
         for key in STATUS_FLAG_KEYS:
             rec[key][k] = getattr(st, key[4:])
+    belief = tick.diag_belief
+    if belief is not None:
+        rec["ecu_prior_edge_count"][k] = belief.prior_edge_count
+        rec["ecu_change_detect_count"][k] = belief.change_detect_count
 
 
 #: How many plain progress lines a run prints (``progress_lines``): one at each tenth.
@@ -393,7 +415,7 @@ def _simulate(
         rec_w["torque_driver_nm"] = np.empty((n, 4))
         mcu_fallback = np.empty(n, dtype=np.int8)
         ecu_mode = np.empty(n, dtype=np.int8)
-        rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS + STATUS_KEYS}
+        rec_est = {k: np.full(n, np.nan) for k in ESTIMATE_KEYS + STATUS_KEYS + DIAG_BELIEF_KEYS}
     bar = tqdm(total=n, unit="tick", disable=not progress, mininterval=0.5, leave=False)
     # The ticks after which a plain progress line is due: each tenth, and never after the
     # last (the sentinel).

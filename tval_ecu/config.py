@@ -347,6 +347,12 @@ SETTINGS: Final[tuple[Setting, ...]] = (
         "reinit_after_steps", "int", "cycles", "cycles with every measurement gated before a "
         "re-initialisation",
     ),
+    _est(
+        "diffusion_per_sqrt_s", "number", "1/sqrt(s)", "the parameters' random walk: relative "
+        "for B, C, D, absolute for E",
+    ),
+    _est("change_drift", "number", "sd", "k, the change test's CUSUM drift"),
+    _est("change_threshold", "number", "", "h, the change test's CUSUM threshold"),
 )
 # fmt: on
 

@@ -54,7 +54,7 @@ import numpy as np
 
 
 def _prefer_wide_vectors() -> None:
-    """Let LLVM use 512-bit vectors on CPUs that have them (module docstring).
+    """Let LLVM use 512-bit vectors on CPUs that have them (module docstring), or not.
 
     LLVM's tuning for Intel's AVX-512 server cores prefers 256-bit vectors (against the
     clock reduction that wide vectors can cause in light code); the kernels here are
@@ -62,9 +62,12 @@ def _prefer_wide_vectors() -> None:
     (``docs/performance.md``). This sets numba's own CPU settings,
     ``numba.core.config.CPU_NAME`` and ``CPU_FEATURES`` (what ``NUMBA_CPU_NAME`` and
     ``NUMBA_CPU_FEATURES`` set), to the host's CPU and features with
-    ``-prefer-256-bit``; the process's environment is left as it is. Nothing is set when
-    either is set already (numba's environment variables rule), when
-    ``TVAL_JIT_VECTOR_BITS`` is 256, or when the CPU has no AVX-512.
+    ``-prefer-256-bit``; the process's environment is left as it is. With
+    ``TVAL_JIT_VECTOR_BITS`` = 256 the features end in ``+prefer-256-bit`` instead: LLVM's
+    own tuning for AMD's AVX-512 cores (znver4, znver5) prefers 512-bit vectors, so
+    leaving the setting to the host would not give 256-bit code there. Nothing is set
+    when either is set already (numba's environment variables rule) or when the CPU
+    has no AVX-512.
 
     This runs when this module is imported, before its first kernel is declared, and
     cannot run later: numba builds its CPU target (LLVM's target machine, for the CPU
@@ -75,8 +78,6 @@ def _prefer_wide_vectors() -> None:
     late: the programs import the kernels first.
     """
     config: Any = numba.core.config  # its settings are module globals made at run time
-    if os.environ.get("TVAL_JIT_VECTOR_BITS") == "256":
-        return
     if config.CPU_NAME is not None or config.CPU_FEATURES is not None:
         return
     if "_toplevel_target_context" in vars(numba.core.registry.cpu_target):
@@ -84,8 +85,10 @@ def _prefer_wide_vectors() -> None:
     features = llvm.get_host_cpu_features()
     if not features.get("avx512f", False):
         return
+    narrow = os.environ.get("TVAL_JIT_VECTOR_BITS") == "256"
+    prefer = "+prefer-256-bit" if narrow else "-prefer-256-bit"
     config.CPU_NAME = llvm.get_host_cpu_name()
-    config.CPU_FEATURES = features.flatten() + ",-prefer-256-bit"
+    config.CPU_FEATURES = f"{features.flatten()},{prefer}"
 
 
 _prefer_wide_vectors()
@@ -354,12 +357,13 @@ def exp_normal(x: float) -> float:
 
 @inline
 def sin_cos(y: float, c: Real) -> tuple[float, float]:
-    r"""Sine and cosine of y in :math:`[-\pi, \pi]`, to 8e-13 in float64.
+    r"""Sine and cosine of y in :math:`[-3\pi/2, 3\pi/2]`, to 8e-13 in float64.
 
     Outside :math:`[-\pi/2, \pi/2]` the argument is reflected,
-    :math:`\sin y = \sin(\pm\pi - y)`, :math:`\cos y = -\cos(\pm\pi - y)`. The Magic
-    Formula's argument :math:`C \arctan\varphi` stays in :math:`[-\pi, \pi]` for C <= 2
-    (the prior's C is at most 1.7).
+    :math:`\sin y = \sin(\pm\pi - y)`, :math:`\cos y = -\cos(\pm\pi - y)`, which
+    brings every y in :math:`[-3\pi/2, 3\pi/2]` into it. The Magic Formula's argument
+    :math:`C \arctan\varphi` stays in :math:`[-C\pi/2, C\pi/2]`, inside that range for
+    C <= 3 (the prior's C is at most 1.7).
     """
     far = abs(y) > c.half_pi
     r = (c.pi - y if y > c.zero else -c.pi - y) if far else y

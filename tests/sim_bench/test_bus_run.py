@@ -172,6 +172,8 @@ def test_the_log_decodes_with_cantools_every_frame_with_good_counters(short_logs
         "TVAL_DIAG": n // 10,
         "TVAL_DIAG_EST": n // 10,
         "TVAL_LEARNING": n // 2,
+        "TVAL_BOUNDS": n // 2,
+        "TVAL_DIAG_BELIEF": n // 10,
     }
     est = [
         CANTOOLS.decode_message(m.arbitration_id, m.data)
@@ -412,3 +414,15 @@ def test_a_run_with_an_ecu_plots_its_estimates(tmp_path):
         valid = np.isfinite(ts["est_peak_mu"])
         assert valid[-100:].all() and not valid[0]  # not available before the first data
         assert np.all(ts["est_peak_mu_std"][valid] >= 0)
+        # D's bounds (TVAL_BOUNDS) are valid exactly with the estimate, on 0.001 steps.
+        p05, p95 = ts["est_peak_mu_p05"], ts["est_peak_mu_p95"]
+        both = np.isfinite(p05) & np.isfinite(p95)
+        assert valid[-100:].all() and both[-100:].all() and not both[0]
+        assert np.all(p05[both] <= p95[both])
+        np.testing.assert_allclose(p05[both] * 1000, np.round(p05[both] * 1000), atol=1e-6)
+        # The belief's status flags and counts, as received (NaN before the first frame).
+        for key in ("ecu_est_prior_edge", "ecu_est_change_detected"):
+            assert set(np.unique(ts[key][-100:])) <= {0.0, 1.0}, key
+        for key in ("ecu_prior_edge_count", "ecu_change_detect_count"):
+            counts = ts[key][np.isfinite(ts[key])]
+            assert counts.size > 0 and np.all(np.diff(counts) >= 0), key

@@ -336,3 +336,114 @@ def test_the_shipped_holdout_campaign_loads():
         "holdout-eudc",
         "holdout-wltc",
     }
+
+
+def test_the_shipped_belief_campaign_loads():
+    spec = load_spec(REPO / "sim_bench/data/campaigns/belief.toml")
+    assert len(spec.jobs) == 30
+    assert {j.scenario for j in spec.jobs} == {
+        "eudc-mixed",
+        "eudc-mixed-real",
+        "nedc-ice",
+        "eudc-silent-change",
+        "holdout-eudc",
+        "holdout-wltc",
+    }
+    assert {j.particles for j in spec.jobs} == {2000}
+    assert {j.seed for j in spec.jobs} == {1, 2, 3, 4, 5}
+
+
+BELIEF_COLUMNS = {
+    "coverage_68_cycle_end_pct": pa.float64(),
+    "coverage_90_cycle_end_pct": pa.float64(),
+    "coverage_95_cycle_end_pct": pa.float64(),
+    "d_below_p05_pct": pa.float64(),
+    "quantile_90_coverage_pct": pa.float64(),
+    "prior_edge_pct": pa.float64(),
+    "truth_outside_prior_pct": pa.float64(),
+    "moving_time_s": pa.float64(),
+    "silent_changes": pa.int64(),
+    "silent_changes_missed": pa.int64(),
+    "silent_change_delay_median_s": pa.float64(),
+    "change_false_alarms": pa.int64(),
+    "change_false_alarms_per_1000_s": pa.float64(),
+    "visible_change_detections": pa.int64(),
+}
+
+
+def _belief_outcomes():
+    """Three runs of one scenario from the hand-made series: two with a silent change
+    missed (their median delay infinite), one with both found (1.35 s), no false alarm."""
+    from sim_bench.campaign import RunJob
+    from sim_bench.learning import learning_figures
+    from sim_bench.scenario import load_scenario
+    from tests.sim_bench.belief_series import series
+
+    vehicle = load_scenario("short-dry").vehicle
+    jobs, outcomes = [], {}
+    for seed, detect_second in ((1, False), (2, False), (3, True)):
+        ts = series(detect_second=detect_second)
+        if seed == 3:
+            ts["ecu_est_change_detected"][5400:5600] = 0.0  # drop the false alarm at 55 s
+        job = RunJob(
+            f"{seed:016x}", "belief-test", "", "b.toml", "/", seed, "regulated", 1000, None
+        )
+        summary = {"sim_s": 80.0, "wall_s": 1.0, "tval": learning_figures(ts, vehicle)}
+        jobs.append(job)
+        outcomes[job.id] = {"id": job.id, "status": "ok", "summary": summary}
+    return jobs, outcomes
+
+
+def test_the_belief_columns_carry_the_runs_figures():
+    from sim_bench.campaign import run_row
+
+    names = dict(RUN_COLUMNS)
+    for column, kind in BELIEF_COLUMNS.items():
+        assert names[column] == kind, column
+    assert ("d_p05", pa.float64()) in CYCLE_COLUMNS and ("d_p95", pa.float64()) in CYCLE_COLUMNS
+    jobs, outcomes = _belief_outcomes()
+    row = run_row(jobs[0], outcomes[jobs[0].id])
+    assert row["coverage_90_cycle_end_pct"] == pytest.approx(50.0)
+    assert row["coverage_95_cycle_end_pct"] == pytest.approx(75.0)
+    assert row["d_below_p05_pct"] == pytest.approx(10.0)
+    assert row["quantile_90_coverage_pct"] == pytest.approx(80.0)
+    assert row["prior_edge_pct"] == pytest.approx(10.0)
+    assert row["truth_outside_prior_pct"] == pytest.approx(100 * 1000 / 7800)
+    assert row["moving_time_s"] == pytest.approx(78.0)
+    assert (row["silent_changes"], row["silent_changes_missed"]) == (2, 1)
+    assert row["silent_change_delay_median_s"] is None  # infinite
+    assert row["change_false_alarms"] == 2 and row["visible_change_detections"] == 1
+    assert row["change_false_alarms_per_1000_s"] == pytest.approx(2000 / 78)
+    third = run_row(jobs[2], outcomes[jobs[2].id])
+    assert third["silent_change_delay_median_s"] == pytest.approx(1.35)
+    assert third["change_false_alarms"] == 1
+    # A run whose summary predates these figures has them null, not zero.
+    old = {"id": "x", "status": "ok", "summary": {"tval": {"cycles": []}}}
+    row = run_row(jobs[0], old)
+    assert all(row[c] is None for c in BELIEF_COLUMNS)
+
+
+def test_the_campaign_report_shows_the_belief_figures(tmp_path):
+    from sim_bench.campaign import CampaignSpec, write_tables
+    from sim_bench.campaign_report import write_campaign_report
+
+    jobs, outcomes = _belief_outcomes()
+    runs, cycles = write_tables(CampaignSpec("belief-test", "", tuple(jobs)), outcomes, tmp_path)
+    assert [c for c, _ in RUN_COLUMNS] == runs.column_names
+    assert cycles.column("d_p05").null_count < cycles.num_rows
+    write_campaign_report(tmp_path, plots=False)
+    md = (tmp_path / "campaign.md").read_text()
+    lines = md.splitlines()
+    head = next(i for i, line in enumerate(lines) if line.startswith("| scenario | runs"))
+    header = [c.strip() for c in lines[head].strip("|").split("|")]
+    row = dict(zip(header, [c.strip() for c in lines[head + 2].strip("|").split("|")], strict=True))
+    # 4 full cycles per run, two of them within the 90 % interval.
+    assert row["90 % coverage at cycle ends (%)"] == "50"
+    assert row["D below p05, mean (%)"] == "10.0"
+    # (2 + 2 + 1) false alarms in 3 x 78 s.
+    assert row["false alarms per 1000 s"] == f"{5000 / 234:.2f}"
+    # The runs' medians: infinite, infinite, 1.35 s: the median is infinite.
+    assert row["median detection delay (s)"] == "missed"
+    assert "Silent changes detected: 4 of 6 over 3 runs" in md
+    assert "D below the published 5 % quantile 10.0 (10.0-10.0) %" in md
+    assert "D inside its 68 / 90 / 95 % interval at the cycle ends: 25 / 50 / 75 %." in md

@@ -57,7 +57,7 @@ RECOVER_MS = 1100
 @pytest.fixture(scope="module")
 def matrix(tmp_path_factory):
     out = tmp_path_factory.mktemp("fault-matrix")
-    return {kind: run_case(kind, 1000, out) for kind in CASES}
+    return {kind: run_case(kind, 2000, out) for kind in CASES}
 
 
 @pytest.mark.parametrize("kind", list(CASES))

@@ -56,13 +56,13 @@ def test_run_log_replay_check_round_trip_is_bit_exact(tmp_path, capsys, suffix):
     assert "identical" in capsys.readouterr().out
     with can.LogReader(str(out / "replay.log")) as reader:
         replayed = list(reader)
-    assert len(replayed) == 300 * 2 + 150 * 3 + 30 * 2  # 3 s of ECU frames
+    assert len(replayed) == 300 * 2 + 150 * 4 + 30 * 3  # 3 s of ECU frames
     assert (out / "summary.json").is_file()
 
 
 def test_the_committed_reference_trace_replays_identically(capsys):
     assert bench_main(["replay", str(REFERENCE), "--check"]) == 0
-    assert "identical: 11100 ECU frames match the log" in capsys.readouterr().out
+    assert "identical: 12900 ECU frames match the log" in capsys.readouterr().out
 
 
 def test_a_changed_ecu_is_reported_at_its_first_divergence(candump, capsys):

@@ -205,3 +205,46 @@ def test_progress_bar_shows_simulated_time_and_the_ecu_mode_unless_quiet(tmp_pat
     bars = [line for line in shown.splitlines() if "tick/s" in line]
     assert any(re.search(r"/1000 .*, t=\d+\.\d s, ECU [A-Z_]+", bar) for bar in bars), bars
     assert "tick/s" not in _on_a_terminal([*args, "--quiet"])
+
+
+def test_report_shows_the_belief_section_from_the_summary():
+    from sim_bench.learning import learning_figures
+    from sim_bench.report_md import render_report
+    from sim_bench.scenario import load_scenario
+    from tests.sim_bench.belief_series import series
+
+    base = summary(1.0) | {"sim_s": 80.0, "wall_s": 1.0}
+    tval = learning_figures(series(), load_scenario("short-dry").vehicle)
+    report = render_report(base | {"tval": tval}, None, [], None)
+    heading = "Belief: calibration, bounds and change detection"
+    rows = table_rows(report, heading)
+    split = next(i for i, r in enumerate(rows) if r[0] == "change (s)")
+    figures = {r[0]: (r[1], r[2]) for r in rows[:split]}
+    cover = tval["d_interval_coverage_cycle_end_pct"]
+    key = "D within its 68 / 90 / 95 % interval at the ends of the cycles reaching w1 = 1 (%)"
+    assert figures[key] == ("68 / 90 / 95", "25.0 / 50.0 / 75.0 (4 cycles)")
+    assert cover == {"68": 25.0, "90": 50.0, "95": 75.0}
+    key = "D below its published 5 % quantile, share of the time above 5 m/s (%)"
+    assert figures[key][1] == fmt(tval["d_below_p05_pct"], 1) == "10.0"
+    key = "D within its published 5 % to 95 % quantiles, share of that time (%)"
+    assert figures[key][1] == "80.0"
+    assert figures["belief flagged at the prior box's edge, share of that time (%)"][1] == "10.0"
+    assert figures["silent road changes: detected / all"][1] == "1 / 2"
+    # One of the two silent changes missed: the median is infinite.
+    key = "detection delay after a silent change, median, missed ones infinite (s)"
+    assert figures[key] == ("at most 2", "missed")
+    assert figures["false alarms (detections not attributed to a road change)"][1] == "2"
+    assert figures["false alarms per 1,000 s above 5 m/s"] == ("at most 1", "25.64")
+    assert figures["detections attributed to sensor-visible / minor road changes"][1] == "1 / 1"
+    changes = rows[split + 1 :]
+    assert [r[0] for r in changes] == ["10.00", "20.00", "30.00", "40.00", "60.00"]
+    assert changes[0][1] == "dry -> gravel" and changes[0][5] == "silent"
+    assert changes[0][7] == "1.20" and changes[2][7] == "missed"
+    assert changes[4][7] == "-"  # a visible change with no detection is not "missed"
+
+    # All detected: the median is a number.
+    tval = learning_figures(series(detect_second=True), load_scenario("short-dry").vehicle)
+    report = render_report(base | {"tval": tval}, None, [], None)
+    medians = {r[0]: r[2] for r in table_rows(report, heading)}
+    key = "detection delay after a silent change, median, missed ones infinite (s)"
+    assert medians[key] == "1.35"

@@ -1,3 +1,4 @@
+import itertools
 import textwrap
 
 import pytest
@@ -54,6 +55,28 @@ def test_eudc_mixed_has_the_papers_features():
     assert s.surfaces.surface_at(320 * sec).name == "wet"
     assert s.surfaces.surface_at(337 * sec).name == "wet"
     assert s.cycle.speed_at(340.0) == pytest.approx(35.33, abs=0.01)
+
+
+def test_eudc_silent_change_has_silent_and_visible_changes_while_moving():
+    from sim_bench.learning import CHANGE_MATCH_S, MOVING_SPEED_M_S, SILENT_CHANGE_FRACTION
+
+    s = load_scenario("eudc-silent-change")
+    changes = s.surfaces.changes
+    kinds = []
+    for old, new in itertools.pairwise(changes):
+        d_old, d_new = float(old.surface.tyre.D), float(new.surface.tyre.D)
+        if old.surface.rain_sensor != new.surface.rain_sensor:
+            kinds.append("visible")
+        else:
+            rel = abs(d_new - d_old) / d_old
+            kinds.append("silent" if rel >= SILENT_CHANGE_FRACTION else "minor")
+        # Each change while moving, each road longer than a detection's window.
+        assert s.cycle.speed_at(new.t_ns / 1e9) > MOVING_SPEED_M_S
+        assert (new.t_ns - old.t_ns) / 1e9 > CHANGE_MATCH_S
+    assert kinds == ["silent", "silent", "visible", "silent", "visible"]
+    gravel, polished = changes[1].surface, changes[4].surface
+    assert (gravel.tyre.C, gravel.tyre.D, gravel.rain_sensor) == (1.65, 0.60, "dry")
+    assert (changes[3].surface.tyre.D, polished.tyre.D, polished.rain_sensor) == (0.7, 0.45, "rain")
 
 
 def test_good_file_and_explicit_surface(tmp_path):
@@ -124,8 +147,8 @@ def test_bad_vehicle_overrides_name_the_key(tmp_path, table, message):
             r"surface\[1\].t_s = 0.0 must be greater than surface\[0\].t_s",
         ),
         (
-            ("D = 0.55", "D = 1.9"),
-            r"surface\[1\].D = 1.9 .* outside the estimator prior D in \[0.2, 1.6\]",
+            ("D = 0.55", "D = 1.7"),
+            r"surface\[1\].D = 1.7 .* outside the estimator prior D in \[0.05, 1.6\]",
         ),
         (("C = 1.5", "C = 2.0"), r"surface\[1\].C = 2.0 .* prior C in \[1.3, 1.7\]"),
         (("E = 0.3\n", ""), r"surface\[1\] needs name .* missing: E"),
@@ -138,8 +161,8 @@ def test_bad_vehicle_overrides_name_the_key(tmp_path, table, message):
             r"'gravel' is not a built-in surface; allowed: dry, wet, snow, ice",
         ),
         (
-            ('name = "dry"', 'name = "ice"'),
-            r"surface\[0\].D = 0.1 \(surface 'ice'\) is outside .* allow_outside_prior",
+            ("D = 0.55", "D = 0.03"),
+            r"surface\[1\].D = 0.03 .* outside .* allow_outside_prior",
         ),
         (("seed = 1", "seed = -3"), r"seed = -3 must be an integer in 0\.\.9223372036854775807"),
         (
@@ -267,6 +290,15 @@ def test_faults_that_need_the_dbc_are_checked_when_the_bench_starts(tmp_path):
     scenario = load_scenario(write(tmp_path, GOOD + bad))
     with pytest.raises(BenchSetupError, match="signal = 'NO_SUCH' is not in WHEEL_SPEEDS"):
         run_on_bus(scenario, BusOptions())
+
+
+def test_the_ecu_messages_a_drop_may_target_are_every_message_the_ecu_sends():
+    from sim_bench.faults import ECU_MESSAGES, SENSOR_MESSAGES
+    from tval_ecu.can.dbc import load_database
+
+    db = load_database()
+    assert {db[name].spec.frame_id for name in ECU_MESSAGES} == db.ids_sent_by("TVAL_ECU")
+    assert {db[name].spec.frame_id for name in SENSOR_MESSAGES} <= db.ids_received_by("TVAL_ECU")
 
 
 def test_duration_and_seed_limits_name_the_option_and_the_range():

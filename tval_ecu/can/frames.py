@@ -11,7 +11,7 @@ from collections.abc import Callable, Mapping
 from types import MappingProxyType
 from typing import Any
 
-from tval_ecu.can.dbc import CanDatabase, DecodedValue, SignalValue
+from tval_ecu.can.dbc import CanDatabase, DecodedValue, SignalSpec, SignalValue
 from tval_ecu.core.messages import (
     SURFACE_STATES,
     DriverDemand,
@@ -22,7 +22,9 @@ from tval_ecu.core.messages import (
     RainLight,
     Range,
     TorqueCommand,
+    TvalBounds,
     TvalDiag,
+    TvalDiagBelief,
     TvalDiagEst,
     TvalEstimate,
     TvalLearning,
@@ -166,6 +168,8 @@ _STATUS_FLAGS = (
     ("FAULT_MCU", "fault_mcu"),
     ("BRAKE_OVERRIDE", "brake_override"),
     ("FAULT_TX", "fault_tx"),
+    ("EST_PRIOR_EDGE", "est_prior_edge"),
+    ("EST_CHANGE_DETECTED", "est_change_detected"),
 )
 
 
@@ -204,30 +208,45 @@ _LEARNING_VALUES = (
     ("ENERGY_RATIO", "energy_ratio"),
     ("DCEE_INCREMENT", "dcee_increment_nm"),
 )
+#: (signal, field) of the optional values of ``TVAL_BOUNDS``, after ``BOUNDS_VALID``.
+_BOUNDS_VALUES = (("PEAK_MU_P05", "peak_mu_p05"), ("PEAK_MU_P95", "peak_mu_p95"))
+#: (signal, field) of ``TVAL_DIAG_BELIEF``'s value that the step clips to its range.
+_DIAG_BELIEF_VALUES = (("CHANGE_STAT", "change_statistic"),)
 
 
 def published_ranges(db: CanDatabase) -> PublishedRanges:
     """The DBC's [minimum, maximum] of every published figure's signal, by field name.
 
-    ``TVAL_ESTIMATE``, ``TVAL_SAFETY`` and ``TVAL_LEARNING``'s values (the step clips
-    each figure to its range, :class:`~tval_ecu.core.messages.PublishedRanges`).
+    ``TVAL_ESTIMATE``, ``TVAL_SAFETY``, ``TVAL_LEARNING`` and ``TVAL_BOUNDS``'s values and
+    ``TVAL_DIAG_BELIEF.CHANGE_STAT`` (the step clips each figure to its range,
+    :class:`~tval_ecu.core.messages.PublishedRanges`), and the resolution of the figures
+    the step rounds outwards (``PEAK_MU_P05``, ``PEAK_MU_P95``, ``STOP_DIST_MIN``).
     """
 
+    def signals(message: str) -> dict[str, SignalSpec]:
+        return {s.name: s for s in db[message].spec.signals}
+
     def ranges(message: str, values: tuple[tuple[str, str], ...]) -> Mapping[str, Range]:
-        signals = {s.name: s for s in db[message].spec.signals}
+        specs = signals(message)
         return MappingProxyType(
-            {field: (signals[sig].minimum, signals[sig].maximum) for sig, field in values}
+            {field: (specs[sig].minimum, specs[sig].maximum) for sig, field in values}
         )
 
+    bounds, safety = signals("TVAL_BOUNDS"), signals("TVAL_SAFETY")
+    resolution = {field: bounds[sig].scale for sig, field in _BOUNDS_VALUES}
+    resolution["stop_dist_min_m"] = safety["STOP_DIST_MIN"].scale
     return PublishedRanges(
         estimate=ranges("TVAL_ESTIMATE", _ESTIMATE_VALUES),
         safety=ranges("TVAL_SAFETY", (("V_CRIT", "v_crit_m_s"), *_SAFETY_VALUES)),
         learning=ranges("TVAL_LEARNING", _LEARNING_VALUES),
+        bounds=ranges("TVAL_BOUNDS", _BOUNDS_VALUES),
+        diag_belief=ranges("TVAL_DIAG_BELIEF", _DIAG_BELIEF_VALUES),
+        resolution=MappingProxyType(resolution),
     )
 
 
 def _valid_and_values(
-    msg: TvalEstimate | TvalSafety | TvalLearning,
+    msg: TvalEstimate | TvalSafety | TvalLearning | TvalBounds,
     valid: str,
     values: tuple[tuple[str, str], ...],
 ) -> dict[str, SignalValue]:
@@ -331,6 +350,37 @@ def learning_signals(msg: TvalLearning) -> dict[str, SignalValue]:
 def learning_from(signals: Signals) -> TvalLearning:
     """``TVAL_LEARNING`` to :class:`TvalLearning`."""
     return TvalLearning(**_valid_and_values_from(signals, "LEARNING_VALID", _LEARNING_VALUES))
+
+
+def bounds_signals(msg: TvalBounds) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_BOUNDS`` (None values go out as SNA)."""
+    return _valid_and_values(msg, "BOUNDS_VALID", _BOUNDS_VALUES)
+
+
+def bounds_from(signals: Signals) -> TvalBounds:
+    """``TVAL_BOUNDS`` to :class:`TvalBounds`."""
+    return TvalBounds(**_valid_and_values_from(signals, "BOUNDS_VALID", _BOUNDS_VALUES))
+
+
+def diag_belief_signals(msg: TvalDiagBelief) -> dict[str, SignalValue]:
+    """Signals of ``TVAL_DIAG_BELIEF`` (counts saturate at the 16-bit maximum).
+
+    A ``change_statistic`` of None goes out as SNA.
+    """
+    return {
+        "PRIOR_EDGE_COUNT": min(msg.prior_edge_count, 0xFFFF),
+        "CHANGE_DETECT_COUNT": min(msg.change_detect_count, 0xFFFF),
+        "CHANGE_STAT": msg.change_statistic,
+    }
+
+
+def diag_belief_from(signals: Signals) -> TvalDiagBelief:
+    """``TVAL_DIAG_BELIEF`` to :class:`TvalDiagBelief`."""
+    return TvalDiagBelief(
+        prior_edge_count=round(_num(signals, "PRIOR_EDGE_COUNT")),
+        change_detect_count=round(_num(signals, "CHANGE_DETECT_COUNT")),
+        change_statistic=_opt(signals, "CHANGE_STAT"),
+    )
 
 
 #: Decoders of the messages the ECU receives, by DBC message name.

@@ -183,6 +183,12 @@ class TvalStatus:
     """The brake pedal is pressed: TVAL handed back, no drive torque requested."""
     fault_tx: bool = False
     """A frame of the ECU failed its own DBC check and was withheld within the last second."""
+    est_prior_edge: bool = False
+    """The estimator's belief is at its prior box's edge this cycle (its bounds are then
+    conservative)."""
+    est_change_detected: bool = False
+    """The estimator's innovation test detected a road change the rain/light sensor did
+    not report within the last second."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,6 +239,25 @@ class TvalLearning:
         return cls(False, None, None, None, None)
 
 
+@dataclass(frozen=True, slots=True)
+class TvalBounds:
+    """``TVAL_BOUNDS``: the 5 % and 95 % quantiles of the peak friction D.
+
+    Both None while ``valid`` is False (exactly while ``TVAL_ESTIMATE`` is invalid).
+    """
+
+    valid: bool
+    peak_mu_p05: float | None
+    """D's 5 % quantile, rounded down to the signal's resolution."""
+    peak_mu_p95: float | None
+    """D's 95 % quantile, rounded up to the signal's resolution."""
+
+    @classmethod
+    def not_available(cls) -> TvalBounds:
+        """The bounds sent while no estimator runs: invalid, every value SNA."""
+        return cls(False, None, None)
+
+
 #: A signal's [minimum, maximum] in physical units.
 Range = tuple[float, float]
 
@@ -243,13 +268,20 @@ class PublishedRanges:
 
     The DBC is their one source: the application reads them from it
     (:func:`tval_ecu.can.frames.published_ranges`), and the step clips every figure of
-    :class:`TvalEstimate`, :class:`TvalSafety` (``v_crit_m_s``: its finite values) and
-    :class:`TvalLearning` to its signal's range, as a value outside it cannot be sent.
+    :class:`TvalEstimate`, :class:`TvalSafety` (``v_crit_m_s``: its finite values),
+    :class:`TvalLearning`, :class:`TvalBounds` and :class:`TvalDiagBelief`'s
+    ``change_statistic`` to its signal's range, as a value outside it cannot be sent.
     """
 
     estimate: Mapping[str, Range]
     safety: Mapping[str, Range]
     learning: Mapping[str, Range]
+    bounds: Mapping[str, Range]
+    diag_belief: Mapping[str, Range]
+    """``change_statistic``'s range (the counts saturate at their 16 bits instead)."""
+    resolution: Mapping[str, float]
+    """The signal's step (its DBC scale) of each figure the step rounds outwards, by field
+    name: ``peak_mu_p05`` (down), ``peak_mu_p95`` and ``stop_dist_min_m`` (up)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -273,6 +305,18 @@ class TvalDiagEst:
 
 
 @dataclass(frozen=True, slots=True)
+class TvalDiagBelief:
+    """``TVAL_DIAG_BELIEF``: the estimator's belief events since start and its CUSUM.
+
+    ``change_statistic`` (dimensionless, >= 0) is None while no estimate exists.
+    """
+
+    prior_edge_count: int
+    change_detect_count: int
+    change_statistic: float | None
+
+
+@dataclass(frozen=True, slots=True)
 class EcuOutputs:
     """Everything one cycle sends (the runtime picks which are due this cycle)."""
 
@@ -282,4 +326,6 @@ class EcuOutputs:
     safety: TvalSafety
     diag: TvalDiag
     diag_est: TvalDiagEst
+    bounds: TvalBounds
+    diag_belief: TvalDiagBelief
     learning: TvalLearning = TvalLearning(False, None, None, None, None)

@@ -98,7 +98,9 @@ from tval_ecu.core.messages import (
     PublishedRanges,
     TorqueCommand,
     Torques,
+    TvalBounds,
     TvalDiag,
+    TvalDiagBelief,
     TvalDiagEst,
     TvalEstimate,
     TvalLearning,
@@ -116,16 +118,19 @@ BASE_PERIOD_NS = 10_000_000
 
 ZERO_TORQUES: Torques = (0.0, 0.0, 0.0, 0.0)
 
-#: How long an estimator event (re-initialisation, gated measurement, retrogressive
-#: reset) or a withheld frame (``FAULT_TX``, TVAL's request off meanwhile) stays flagged
-#: on TVAL_STATUS (ns).
-EVENT_FLAG_NS = 1_000_000_000
-#: One-sided 95 % quantile of the standard normal: D's lower confidence bound is
-#: mean - 1.645 std for STOP_DIST_MIN.
-STOP_CONFIDENCE_Z = 1.645
+#: The estimator's change test (:mod:`~tval_ecu.core.estimator.filter`, step 6) runs only
+#: once TVAL has been off this long (ns): a learning cycle re-identifies the road by
+#: itself, and its torque ramps are transients the model follows least well (on
+#: short-mixed every false alarm came at a ramp's end).
+CHANGE_TEST_QUIET_NS = 1_000_000_000
 
-#: Smallest friction used for STOP_DIST_MIN (a lower bound at or below zero means "no
-#: grip known"; the distance then saturates at the signal's maximum).
+#: How long an estimator event (re-initialisation, gated measurement, retrogressive
+#: reset, a road change detected from the innovations) or a withheld frame
+#: (``FAULT_TX``, TVAL's request off meanwhile) stays flagged on TVAL_STATUS (ns).
+EVENT_FLAG_NS = 1_000_000_000
+
+#: Smallest friction used for STOP_DIST_MIN: a 5 % quantile of D below it (at zero: "no
+#: grip known") brakes at this friction, about 1,250 m from 35 m/s.
 STOP_MIN_FRICTION = 0.05
 
 #: Modes in which TVAL may act (the others are start-up and the fallbacks).
@@ -204,9 +209,16 @@ class EcuState:
     reinit_flag_until_ns: int = -1
     rejected_flag_until_ns: int = -1
     retro_flag_until_ns: int = -1
+    change_flag_until_ns: int = -1
+    """Until when ``EST_CHANGE_DETECTED`` shows after a road change detected from the
+    innovations."""
     tx_flag_until_ns: int = -1
     """Until when ``FAULT_TX`` shows (and TVAL's request stays off) after a withheld frame."""
     tval: TvalState = field(default_factory=TvalState)
+    tval_quiet_cycles: int = 0
+    """Cycles since the blend weight was last above 0 (counted up to
+    :data:`CHANGE_TEST_QUIET_NS`'s cycles): the estimator's change test runs only after
+    that long without TVAL."""
     applied_nm: Torques = ZERO_TORQUES
     """The torques the motors applied over the last cycle, as the estimator models them
     (the command, or the motor controller's own fallback, :func:`applied_torques`)."""
@@ -519,7 +531,8 @@ def _run_estimator(
     t = applied
     front_nm, rear_nm = 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3])
     dt_s = params.period_ns / NS_PER_S
-    return pf.step(fs, meas, front_nm, rear_nm, dt_s, _rain_state(inputs))
+    quiet = state.tval_quiet_cycles >= CHANGE_TEST_QUIET_NS // params.period_ns
+    return pf.step(fs, meas, front_nm, rear_nm, dt_s, _rain_state(inputs), change_test=quiet)
 
 
 def _rain_state(inputs: EcuInputs) -> str | None:
@@ -528,15 +541,51 @@ def _rain_state(inputs: EcuInputs) -> str | None:
     return rain.message.surface_state if rain.valid and rain.message is not None else None
 
 
+def _floor_to(x: float, step: float) -> float:
+    """The largest multiple of ``step`` at most ``x`` (non-finite ``x`` unchanged).
+
+    Exact in floating point: the result ``k step`` as computed is never above ``x``.
+    """
+    if not math.isfinite(x):
+        return x
+    k = math.floor(x / step)
+    if (k + 1) * step <= x:
+        k += 1
+    elif k * step > x:
+        k -= 1
+    return k * step
+
+
+def _ceil_to(x: float, step: float) -> float:
+    """The smallest multiple of ``step`` at least ``x`` (non-finite ``x`` unchanged).
+
+    Exact in floating point: the result ``k step`` as computed is never below ``x``.
+    """
+    if not math.isfinite(x):
+        return x
+    k = math.ceil(x / step)
+    if (k - 1) * step >= x:
+        k -= 1
+    elif k * step < x:
+        k += 1
+    return k * step
+
+
 def _published(
     est: Estimate | None, decision: TvalDecision | None, valid: bool, ranges: PublishedRanges
-) -> tuple[TvalEstimate, TvalSafety, TvalLearning]:
-    r"""Estimate, safety and learning figures, each clipped to its signal's DBC range.
+) -> tuple[TvalEstimate, TvalSafety, TvalLearning, TvalBounds]:
+    r"""Estimate, safety, learning figures and D's bounds, each clipped to its DBC range.
 
-    Minimum stopping distance at the estimated speed, braking at the lower confidence
-    bound of the peak friction:
+    D's 5 % quantile is rounded down and its 95 % quantile up to their signals'
+    resolution (``TVAL_BOUNDS`` never narrows the belief). The minimum stopping distance
+    at the estimated speed brakes at the 5 % quantile as published,
+    :math:`\lfloor D_{05} \rfloor`, and is rounded up to its signal's resolution (never
+    less than computed):
 
-    .. math:: d_{min} = \frac{\hat v^2}{2 g \max(\hat D - z\,\sigma_D,\ \mu_{min})}
+    .. math::
+
+        d_{min} = \left\lceil \frac{\hat v^2}{2 g \max(\lfloor D_{05} \rfloor,\ \mu_{min})}
+                  \right\rceil
 
     The critical speed and the understeer gradient are those of the TVAL action (SNA
     while no controller decision exists); an understeering car has no critical speed
@@ -547,8 +596,10 @@ def _published(
             TvalEstimate.not_available(),
             TvalSafety.not_available(),
             TvalLearning.not_available(),
+            TvalBounds.not_available(),
         )
-    e, s, r = ranges.estimate, ranges.safety, ranges.learning
+    e, s, r, b = ranges.estimate, ranges.safety, ranges.learning, ranges.bounds
+    step = ranges.resolution
     fmax_std_n = math.sqrt(est.fmax_rear_var_n2)
     estimate = TvalEstimate(
         valid=True,
@@ -558,9 +609,12 @@ def _published(
         peak_mu_std=_clip(est.peak_mu_std, *e["peak_mu_std"]),
         fmax_rear_std_n=_clip(fmax_std_n, *e["fmax_rear_std_n"]),
     )
-    d_low = max(est.peak_mu - STOP_CONFIDENCE_Z * est.peak_mu_std, STOP_MIN_FRICTION)
+    p05 = _clip(_floor_to(est.peak_mu_p05, step["peak_mu_p05"]), *b["peak_mu_p05"])
+    p95 = _clip(_ceil_to(est.peak_mu_p95, step["peak_mu_p95"]), *b["peak_mu_p95"])
+    bounds = TvalBounds(valid=True, peak_mu_p05=p05, peak_mu_p95=p95)
     speed = est.belief.speed_m_s
-    stop = _clip(speed * speed / (2.0 * GRAVITY_M_S2 * d_low), *s["stop_dist_min_m"])
+    stop_m = speed * speed / (2.0 * GRAVITY_M_S2 * max(p05, STOP_MIN_FRICTION))
+    stop = _clip(_ceil_to(stop_m, step["stop_dist_min_m"]), *s["stop_dist_min_m"])
     v_crit: float | None = None
     k_us: float | None = None
     learning = TvalLearning.not_available()
@@ -578,7 +632,7 @@ def _published(
             dcee_increment_nm=_clip(d.increment_nm, *r["dcee_increment_nm"]),
         )
     safety = TvalSafety(valid=True, v_crit_m_s=v_crit, k_us=k_us, stop_dist_min_m=stop)
-    return estimate, safety, learning
+    return estimate, safety, learning, bounds
 
 
 @dataclass(frozen=True, slots=True)
@@ -752,7 +806,7 @@ def ecu_step(
     decision, tval_state = _controller(r, est, state, params, degraded or tx_fault)
     if probe is not None:
         probe()
-    reinit_until, rejected_until, retro_until = _event_flags(state, est, t)
+    reinit_until, rejected_until, retro_until, change_until = _event_flags(state, est, t)
     blended = _blended(r.target, decision)
     torques, new_state = arbitrate(t, blended, r.sensors_ok, state, params, r.brake)
     new_state = replace(
@@ -760,6 +814,11 @@ def ecu_step(
         estimator=filter_state,
         mode=_tval_mode(new_state.mode, decision, params.policy),
         tval=tval_state,
+        tval_quiet_cycles=(
+            0
+            if decision is not None and decision.blend_weight > 0.0
+            else min(state.tval_quiet_cycles + 1, CHANGE_TEST_QUIET_NS // params.period_ns)
+        ),
         applied_nm=r.applied,
         frozen=r.frozen,
         wheels=r.wheels,
@@ -770,8 +829,9 @@ def ecu_step(
         reinit_flag_until_ns=reinit_until,
         rejected_flag_until_ns=rejected_until,
         retro_flag_until_ns=retro_until,
+        change_flag_until_ns=change_until,
     )
-    estimate, safety, learning = _published(est, decision, r.sensors_ok, params.ranges)
+    estimate, safety, learning, bounds = _published(est, decision, r.sensors_ok, params.ranges)
     faults = _Faults(
         wheel_speeds=not r.inputs.wheel_speeds.valid,
         gnss=not r.gnss_ok,
@@ -783,35 +843,40 @@ def ecu_step(
         tx=tx_fault,
     )
     ess = None if est is None else est.ess
+    prior_edge = est is not None and est.prior_edge
     outputs = EcuOutputs(
         torque_cmd=TorqueCommand(torques),
-        status=_status(new_state, decision, faults, r.brake, t),
+        status=_status(new_state, decision, faults, r.brake, prior_edge, t),
         estimate=estimate,
         safety=safety,
         diag=TvalDiag(h.step_time_us, h.overrun_count, ess, h.rx_fault_count),
         diag_est=_diag_est(filter_state),
+        bounds=bounds,
+        diag_belief=_diag_belief(filter_state, est, params.ranges),
         learning=learning,
     )
     return outputs, new_state
 
 
-def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> tuple[int, int, int]:
+def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> tuple[int, int, int, int]:
     """Until when the estimator events' flags show, :data:`EVENT_FLAG_NS` after each.
 
-    Returns the ends for a re-initialisation, a rejected measurement and a retrogressive
-    reset.
+    Returns the ends for a re-initialisation, a rejected measurement, a retrogressive
+    reset and a road change detected from the innovations.
     """
-    reinit, rejected, retro = (
+    reinit, rejected, retro, change = (
         state.reinit_flag_until_ns,
         state.rejected_flag_until_ns,
         state.retro_flag_until_ns,
+        state.change_flag_until_ns,
     )
     if est is not None:
         until = t_ns + EVENT_FLAG_NS
         reinit = until if est.reinitialised else reinit
         rejected = until if est.rejected_measurements else rejected
         retro = until if est.retro_reset else retro
-    return reinit, rejected, retro
+        change = until if est.change_detected else change
+    return reinit, rejected, retro, change
 
 
 @dataclass(frozen=True, slots=True)
@@ -829,12 +894,18 @@ class _Faults:
 
 
 def _status(
-    state: EcuState, decision: TvalDecision | None, faults: _Faults, brake: bool, t_ns: int
+    state: EcuState,
+    decision: TvalDecision | None,
+    faults: _Faults,
+    brake: bool,
+    prior_edge: bool,
+    t_ns: int,
 ) -> TvalStatus:
     """``TVAL_STATUS`` of one cycle.
 
-    The mode, w1 and the requests of the controller's decision, the faults, and the
-    estimator events still flagged at ``t_ns``.
+    The mode, w1 and the requests of the controller's decision, the faults, whether the
+    belief is at its prior's edge this cycle (``prior_edge``), and the estimator events
+    still flagged at ``t_ns``.
     """
     d = decision
     active = d is not None and d.blend_weight > 0.0
@@ -858,6 +929,8 @@ def _status(
         fault_mcu=faults.mcu,
         brake_override=brake,
         fault_tx=faults.tx,
+        est_prior_edge=prior_edge,
+        est_change_detected=t_ns < state.change_flag_until_ns,
     )
 
 
@@ -869,4 +942,23 @@ def _diag_est(filter_state: FilterState | None) -> TvalDiagEst:
         reinit_count=c.reinits if c else 0,
         meas_reject_count=c.rejected_measurements if c else 0,
         retro_reset_count=c.retro_resets if c else 0,
+    )
+
+
+def _diag_belief(
+    filter_state: FilterState | None, est: Estimate | None, ranges: PublishedRanges
+) -> TvalDiagBelief:
+    """``TVAL_DIAG_BELIEF``: the filter's belief events since start and its CUSUM statistic.
+
+    The counts are 0 without an estimator; the statistic is this cycle's, clipped to its
+    signal's range (None while no estimate exists).
+    """
+    c = filter_state.counters if filter_state is not None else None
+    statistic = None
+    if est is not None:
+        statistic = _clip(est.change_statistic, *ranges.diag_belief["change_statistic"])
+    return TvalDiagBelief(
+        prior_edge_count=c.prior_edge_events if c else 0,
+        change_detect_count=c.change_detections if c else 0,
+        change_statistic=statistic,
     )

@@ -119,7 +119,7 @@ def mu_and_slope_1(
     r"""Compiled scalar :func:`mu_and_slope` for the ECU's kernels (:mod:`.jit`).
 
     The same equations, with :func:`.jit.atan_and_slope` and :func:`.jit.sin_cos`, in the
-    floating-point type of ``c``, for C <= 2 (:func:`.jit.sin_cos`'s range; the prior's C
+    floating-point type of ``c``, for C <= 3 (:func:`.jit.sin_cos`'s range; the prior's C
     is at most 1.7). mu and its slope are within 1e-9 of numpy's ``arctan`` and ``sin``
     in float64 for the prior's parameters (``tests/tval_ecu/core/test_jit.py``).
     """

@@ -52,6 +52,8 @@ _TX: tuple[tuple[str, Callable[[EcuOutputs], dict[str, SignalValue]]], ...] = (
     ("TVAL_DIAG", lambda o: frames.diag_signals(o.diag)),
     ("TVAL_DIAG_EST", lambda o: frames.diag_est_signals(o.diag_est)),
     ("TVAL_LEARNING", lambda o: frames.learning_signals(o.learning)),
+    ("TVAL_BOUNDS", lambda o: frames.bounds_signals(o.bounds)),
+    ("TVAL_DIAG_BELIEF", lambda o: frames.diag_belief_signals(o.diag_belief)),
 )
 
 

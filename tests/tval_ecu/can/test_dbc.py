@@ -17,7 +17,16 @@ from tval_ecu.can.dbc import (
     load_database,
 )
 from tval_ecu.can.e2e import apply_e2e
-from tval_ecu.core.messages import SURFACE_STATES, Mode, TvalEstimate, TvalLearning, TvalSafety
+from tval_ecu.core.messages import (
+    SURFACE_STATES,
+    Mode,
+    TvalBounds,
+    TvalDiagBelief,
+    TvalEstimate,
+    TvalLearning,
+    TvalSafety,
+    TvalStatus,
+)
 
 DB = load_database()
 # Typed as Any: cantools returns a union of database kinds and of decode results.
@@ -37,10 +46,14 @@ REQUIRED = {
         "REQ_AVAILABILITY",
         "REQ_ACTIVE",
         "FAULT_WHEEL_SPEEDS",
+        "EST_PRIOR_EDGE",
+        "EST_CHANGE_DETECTED",
     ),
     "TVAL_ESTIMATE": ("MU_FRONT", "MU_REAR", "PEAK_MU", "PEAK_MU_STD", "FMAX_REAR_STD"),
     "TVAL_SAFETY": ("V_CRIT", "K_US", "STOP_DIST_MIN"),
     "TVAL_DIAG": ("STEP_TIME_US", "OVERRUN_COUNT", "ESS", "RX_FAULT_COUNT"),
+    "TVAL_BOUNDS": ("BOUNDS_VALID", "PEAK_MU_P05", "PEAK_MU_P95"),
+    "TVAL_DIAG_BELIEF": ("PRIOR_EDGE_COUNT", "CHANGE_DETECT_COUNT", "CHANGE_STAT"),
 }
 CONTROL = ("WHEEL_SPEEDS", "GNSS_SPEED", "DRIVER_DEMAND", "RAIN_LIGHT", "TVAL_TORQUE_CMD")
 
@@ -93,6 +106,7 @@ def test_the_published_ranges_are_the_dbcs_for_every_published_value():
         "TVAL_ESTIMATE": (ranges.estimate, TvalEstimate),
         "TVAL_SAFETY": (ranges.safety, TvalSafety),
         "TVAL_LEARNING": (ranges.learning, TvalLearning),
+        "TVAL_BOUNDS": (ranges.bounds, TvalBounds),
     }
     for message, (table, cls) in by_message.items():
         signals = DB[message].spec.data_signals
@@ -100,13 +114,32 @@ def test_the_published_ranges_are_the_dbcs_for_every_published_value():
         assert sorted(table.values()) == sorted((s.minimum, s.maximum) for s in values)
         fields = {f.name for f in dataclasses.fields(cls)} - {"valid"}
         assert set(table) == fields  # every published value has its range
-    assert ranges.safety["stop_dist_min_m"] == (0.0, 800.0)
+    # TVAL_DIAG_BELIEF: the statistic is clipped to its range, the counts saturate.
+    stat = next(s for s in DB["TVAL_DIAG_BELIEF"].spec.signals if s.name == "CHANGE_STAT")
+    assert ranges.diag_belief == {"change_statistic": (stat.minimum, stat.maximum)}
+    assert ranges.safety["stop_dist_min_m"] == (0.0, 100_000.0)
     assert ranges.estimate["mu_front"] == (-2.0, 2.0)
+    # The steps of the figures rounded outwards are the DBC's scales.
+    scales = {s.name: s.scale for spec in DB.specs for s in spec.signals}
+    assert dict(ranges.resolution) == {
+        "peak_mu_p05": scales["PEAK_MU_P05"],
+        "peak_mu_p95": scales["PEAK_MU_P95"],
+        "stop_dist_min_m": scales["STOP_DIST_MIN"],
+    }
+    assert ranges.resolution["peak_mu_p05"] == 0.001
 
 
 def test_control_messages_carry_counter_and_crc_with_distinct_data_ids():
     ids = []
-    for name in (*CONTROL, "TVAL_STATUS", "TVAL_ESTIMATE", "TVAL_SAFETY", "MCU_STATUS"):
+    for name in (
+        *CONTROL,
+        "TVAL_STATUS",
+        "TVAL_ESTIMATE",
+        "TVAL_SAFETY",
+        "TVAL_LEARNING",
+        "TVAL_BOUNDS",
+        "MCU_STATUS",
+    ):
         spec = DB[name].spec
         assert spec.data_id is not None, name
         ids.append(spec.data_id)
@@ -187,6 +220,53 @@ def test_not_available_estimates_go_out_as_sna_and_decode_to_none():
     assert back_u.v_crit_m_s == math.inf
     assert back_u.stop_dist_min_m == pytest.approx(41.5)
     assert CANTOOLS.get_message_by_name("TVAL_ESTIMATE").decode(data)["PEAK_MU"] == "SNA"
+    bnd = DB["TVAL_BOUNDS"]
+    data = bnd.encode(frames.bounds_signals(TvalBounds.not_available()), 5)
+    assert frames.bounds_from(bnd.decode(data)[0]) == TvalBounds.not_available()
+    theirs = CANTOOLS.get_message_by_name("TVAL_BOUNDS").decode(data)
+    assert theirs["PEAK_MU_P05"] == theirs["PEAK_MU_P95"] == "SNA"
+    belief = DB["TVAL_DIAG_BELIEF"]
+    no_estimate = TvalDiagBelief(0, 0, None)
+    data = belief.encode(frames.diag_belief_signals(no_estimate))
+    assert frames.diag_belief_from(belief.decode(data)[0]) == no_estimate
+    assert CANTOOLS.get_message_by_name("TVAL_DIAG_BELIEF").decode(data)["CHANGE_STAT"] == "SNA"
+
+
+def test_the_new_belief_figures_round_trip_through_their_frames():
+    bnd = DB["TVAL_BOUNDS"]
+    bounds = TvalBounds(True, 0.123, 1.087)
+    back = frames.bounds_from(bnd.decode(bnd.encode(frames.bounds_signals(bounds), 7))[0])
+    assert back.valid and back.peak_mu_p05 == pytest.approx(0.123, abs=1e-12)
+    assert back.peak_mu_p95 == pytest.approx(1.087, abs=1e-12)
+    belief = DB["TVAL_DIAG_BELIEF"]
+    msg = TvalDiagBelief(prior_edge_count=12, change_detect_count=3, change_statistic=4.57)
+    data = belief.encode(frames.diag_belief_signals(msg))
+    back_b = frames.diag_belief_from(belief.decode(data)[0])
+    assert (back_b.prior_edge_count, back_b.change_detect_count) == (12, 3)
+    assert back_b.change_statistic == pytest.approx(4.57, abs=1e-9)
+    # Counts saturate at the 16-bit maximum.
+    many = TvalDiagBelief(70_000, 1 << 20, 0.0)
+    signals = frames.diag_belief_signals(many)
+    assert signals["PRIOR_EDGE_COUNT"] == signals["CHANGE_DETECT_COUNT"] == 0xFFFF
+    belief.encode(signals)
+    # A stop distance beyond the old 800 m limit goes out whole.
+    saf = DB["TVAL_SAFETY"]
+    far = TvalSafety(True, 30.0, -0.01, 1270.0)
+    back_s = frames.safety_from(saf.decode(saf.encode(frames.safety_signals(far)))[0])
+    assert back_s.stop_dist_min_m == pytest.approx(1270.0)
+
+
+@pytest.mark.parametrize("flag", ["est_prior_edge", "est_change_detected"])
+def test_the_belief_status_flags_round_trip_at_their_bits(flag):
+    status = DB["TVAL_STATUS"]
+    off = {f.name: False for f in dataclasses.fields(TvalStatus) if f.type == "bool"}
+    msg = TvalStatus(mode=Mode.TVAL_ACTIVE, blend_weight=1.0, **{**off, flag: True})
+    data = status.encode(frames.status_signals(msg), 2)
+    assert frames.status_from(status.decode(data)[0]) == msg
+    bit = {"est_prior_edge": 41, "est_change_detected": 42}[flag]
+    assert int.from_bytes(data, "little") >> 41 & 0b11 == 1 << (bit - 41)
+    theirs = CANTOOLS.get_message_by_name("TVAL_STATUS").decode(data)
+    assert theirs[flag.upper()] == 1
 
 
 def test_decode_rejects_wrong_dlc_bad_crc_and_out_of_range_whole():

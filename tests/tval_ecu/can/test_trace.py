@@ -65,8 +65,8 @@ def test_a_forward_time_jump_is_refused_by_replay_and_timing_before_any_cycle(tm
     with_side_file(jump)
     assert bench_main(["replay", str(jump), "--check"]) == 2
     err = capsys.readouterr().err
-    assert "3600.000000 s without a frame between frame 200 (t = 0.280000 s) and frame 201" in err
-    assert "(t = 3600.280000 s): more than the 60 s allowed (--max-gap-s raises" in err
+    assert "3600.000000 s without a frame between frame 200 (t = 0.260000 s) and frame 201" in err
+    assert "(t = 3600.260000 s): more than the 60 s allowed (--max-gap-s raises" in err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert ecu_main(["timing", "--trace", str(jump), "--particles", "300"]) == 2
     assert "without a frame between frame 200" in capsys.readouterr().err
@@ -220,7 +220,7 @@ def test_frames_are_kept_compactly(tmp_path):
         0x100,
         "0380381127E2449C",
         True,
-        "tval",
+        "tval-replay",  # the reference's ECU frames are a replay's (--update-ref)
     )
 
 

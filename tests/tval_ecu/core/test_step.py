@@ -5,9 +5,11 @@ import itertools
 import numpy as np
 import pytest
 
-from tests.helpers import RANGES, wheel_omega
+from tests.helpers import DB, RANGES, wheel_omega
+from tval_ecu.can import frames
 from tval_ecu.core.allocation import driver_wheel_torques
 from tval_ecu.core.controller.tval import TvalState
+from tval_ecu.core.estimator.filter import Estimate, ParticleFilter
 from tval_ecu.core.messages import (
     DriverDemand,
     EcuInputs,
@@ -18,18 +20,23 @@ from tval_ecu.core.messages import (
     Received,
     RuntimeHealth,
     RxStatus,
+    TvalBounds,
+    TvalDiagBelief,
     TvalEstimate,
     TvalSafety,
     WheelSpeeds,
 )
 from tval_ecu.core.plausibility import FROZEN_REPEATS
 from tval_ecu.core.step import (
+    EVENT_FLAG_NS,
+    STOP_MIN_FRICTION,
     EcuParams,
     EcuState,
     applied_torques,
     ecu_step,
     mcu_fallback,
 )
+from tval_ecu.core.vehicle import GRAVITY_M_S2
 from tval_ecu.vehicle import load_vehicle
 
 VEHICLE = load_vehicle()
@@ -480,3 +487,132 @@ def test_the_brake_forbids_drive_torque_in_the_fallback_modes_too():
             assert now <= max(before, 0.0) and (before - now) <= RATE + 1e-9
         prev = out.torque_cmd.torque_nm
     assert Mode.FALLBACK_HOLD in modes and max(prev) <= 0.0
+
+
+#: A speed (m/s) at which braking at STOP_MIN_FRICTION takes 1,270 m.
+FAST_M_S = 35.3
+
+
+def fast_inputs(k, wheels=OK):
+    """Fresh inputs of cycle ``k`` at :data:`FAST_M_S`, a light drive request."""
+    omega = FAST_M_S / VEHICLE.radius_m + 0.05 * ((7 * k) % 5 - 2)
+    return EcuInputs(
+        t_ns=k * P,
+        wheel_speeds=Received(WheelSpeeds((omega,) * 4), wheels, True),
+        gnss=Received(GnssSpeed(FAST_M_S, True), OK, True),
+        driver=Received(DriverDemand(0.3, True, False, True, 10.0), OK, True),
+        rain_light=Received(RainLight("dry", 0.0), OK),
+        health=RuntimeHealth(0, 0, False, 0),
+    )
+
+
+def patch_estimates(monkeypatch, fields_of):
+    """Make the filter's i-th estimate from now on carry ``fields_of(i)`` (its key
+    ``counters``: the filter's counters to set); returns the estimates the step sees."""
+    real = ParticleFilter.step
+    seen: list[Estimate] = []
+
+    def step(self, *args, **kwargs):
+        est, state = real(self, *args, **kwargs)
+        values = dict(fields_of(len(seen)))
+        counters = values.pop("counters", None)
+        if counters is not None:
+            state = dataclasses.replace(
+                state, counters=dataclasses.replace(state.counters, **counters)
+            )
+        est = dataclasses.replace(est, **values)
+        seen.append(est)
+        return est, state
+
+    monkeypatch.setattr(ParticleFilter, "step", step)
+    return seen
+
+
+def _started(params):
+    state = EcuState.initial(params)
+    _, state = ecu_step(fast_inputs(0), state, params)  # draws the cloud
+    assert state.estimator is not None and state.estimator.initialised
+    return state
+
+
+def test_d_bounds_round_outwards_and_the_stop_distance_brakes_at_the_published_p05(monkeypatch):
+    """PEAK_MU_P05 rounded down, PEAK_MU_P95 up to the 0.001 step (a value on the step
+    stays); STOP_DIST_MIN from the published p05, rounded up to 0.05 m, and no longer
+    clipped at 800 m; the frames carry exactly those values."""
+    state = _started(SMALL)
+    step_m = RANGES.resolution["stop_dist_min_m"]
+    cases = (
+        # (p05, p95) from the filter -> (p05, p95) published
+        ((0.1234, 0.5671), (0.123, 0.568)),
+        ((0.123, 0.568), (0.123, 0.568)),
+        ((0.02, 2.3), (0.02, 2.0)),  # p95 clipped to the signal's range
+        ((-0.01, 0.0001), (0.0, 0.001)),
+    )
+    seen = patch_estimates(
+        monkeypatch, lambda i: {"peak_mu_p05": cases[i][0][0], "peak_mu_p95": cases[i][0][1]}
+    )
+    for k, ((p05, p95), (want05, want95)) in enumerate(cases, start=1):
+        out, _ = ecu_step(fast_inputs(k), state, SMALL)  # one filter step from one state
+        b = out.bounds
+        assert b.valid and out.estimate.valid
+        low, high = b.peak_mu_p05, b.peak_mu_p95
+        assert low is not None and high is not None
+        assert low == pytest.approx(want05, abs=1e-12)
+        assert high == pytest.approx(want95, abs=1e-12)
+        assert low <= max(p05, 0.0) and high >= min(p95, 2.0)
+        speed = seen[k - 1].belief.speed_m_s
+        stop = speed**2 / (2 * GRAVITY_M_S2 * max(low, STOP_MIN_FRICTION))
+        published = out.safety.stop_dist_min_m
+        assert published is not None and stop <= published < stop + step_m
+        assert published / step_m == pytest.approx(round(published / step_m), abs=1e-9)
+        # What goes on the bus is the same, raw value for raw value.
+        bnd, saf = DB["TVAL_BOUNDS"], DB["TVAL_SAFETY"]
+        raw = int.from_bytes(bnd.encode(frames.bounds_signals(b)), "little")
+        assert (raw >> 13) & 0x7FF == round(want05 * 1000)
+        assert (raw >> 24) & 0x7FF == round(want95 * 1000)
+        sent = frames.safety_from(saf.decode(saf.encode(frames.safety_signals(out.safety)))[0])
+        assert sent.stop_dist_min_m is not None and sent.stop_dist_min_m >= stop
+    # At D's floor (0.05) from 35.3 m/s: about 1,270 m, published whole.
+    assert published is not None and 1_260.0 < published < 1_280.0
+
+
+def test_d_bounds_are_invalid_exactly_while_the_estimate_is():
+    out, _ = ecu_step(inputs(0), EcuState.without_estimator(), PARAMS)
+    assert out.bounds == TvalBounds.not_available() and not out.estimate.valid
+    assert out.diag_belief == TvalDiagBelief(0, 0, None)
+    state = EcuState.initial(SMALL)
+    out, state = ecu_step(fast_inputs(0), state, SMALL)  # draws the cloud: no estimate yet
+    assert out.bounds == TvalBounds.not_available() and out.diag_belief.change_statistic is None
+    out, state = ecu_step(fast_inputs(1), state, SMALL)
+    assert out.estimate.valid and out.bounds.valid
+    out, _ = ecu_step(fast_inputs(2, wheels=RxStatus.TIMEOUT), state, SMALL)
+    assert not out.estimate.valid and out.bounds == TvalBounds.not_available()
+
+
+def test_prior_edge_shows_live_and_a_detected_change_for_a_second(monkeypatch):
+    """EST_PRIOR_EDGE only in the cycles the belief is at the prior's edge;
+    EST_CHANGE_DETECTED for EVENT_FLAG_NS after the cycle of a detection; TVAL_DIAG_BELIEF
+    carries the filter's counts and the CUSUM statistic clipped to its range."""
+    state = _started(SMALL)
+
+    def fields_of(i):
+        return {
+            "prior_edge": i in (3, 4),
+            "change_detected": i == 5,
+            "change_statistic": 1000.0 if i == 5 else 0.25 * i,
+            "counters": {"prior_edge_events": 1 if i >= 3 else 0, "change_detections": i // 5},
+        }
+
+    patch_estimates(monkeypatch, fields_of)
+    edge, change, belief = [], [], []
+    for k in range(1, 120):
+        out, state = ecu_step(fast_inputs(k), state, SMALL)
+        edge.append(out.status.est_prior_edge)
+        change.append(out.status.est_change_detected)
+        belief.append(out.diag_belief)
+    assert [i for i, e in enumerate(edge) if e] == [3, 4]
+    cycles = EVENT_FLAG_NS // P
+    assert [i for i, c in enumerate(change) if c] == list(range(5, 5 + cycles))
+    assert belief[2] == TvalDiagBelief(0, 0, 0.5)
+    assert belief[5] == TvalDiagBelief(1, 1, RANGES.diag_belief["change_statistic"][1])
+    assert belief[-1].prior_edge_count == 1 and belief[-1].change_detect_count == 118 // 5

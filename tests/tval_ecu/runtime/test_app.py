@@ -31,15 +31,21 @@ def test_messages_go_out_at_their_dbc_cycle_times(buses):
         send_inputs(bench, k, inputs)
         app.cycle(k * P)
         ids_by_cycle.append(sorted(m.arbitration_id for m in received(bench)))
-    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106]
+    assert ids_by_cycle[0] == [0x100, 0x101, 0x102, 0x103, 0x104, 0x105, 0x106, 0x107, 0x108]
     assert ids_by_cycle[1] == [0x100, 0x101]
-    assert ids_by_cycle[2] == [0x100, 0x101, 0x102, 0x103, 0x106]
+    assert ids_by_cycle[2] == [0x100, 0x101, 0x102, 0x103, 0x106, 0x107]
     assert ids_by_cycle[10] == ids_by_cycle[0]
-    assert app.counters.frames_sent == 40 * 2 + 20 * 3 + 4 * 2
+    assert app.counters.frames_sent == 40 * 2 + 20 * 4 + 4 * 3
     # GNSS and rain/light every 100 ms: valid after 3 frames (k = 20), then the normal
     # modes (driver only, or TVAL ramping up on the fresh belief).
     assert app.state.mode in NORMAL_MODES
     assert app.monitor.fault_count == 0
+
+
+def test_every_message_the_dbc_has_the_ecu_send_has_its_encoder():
+    names = [name for name, _ in app_module._TX]
+    assert len(set(names)) == len(names)
+    assert {DB[name].spec.frame_id for name in names} == DB.ids_sent_by(app_module.ECU_NODE)
 
 
 def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, monkeypatch):
@@ -60,7 +66,7 @@ def test_a_step_that_raises_sends_nothing_and_the_ecu_keeps_its_cycle(buses, mon
     send_inputs(bench, 4, inputs)
     assert app.cycle(4 * P) is not None
     sent = received(bench)
-    assert [m.arbitration_id for m in sent] == [0x100, 0x101, 0x102, 0x103, 0x106]
+    assert [m.arbitration_id for m in sent] == [0x100, 0x101, 0x102, 0x103, 0x106, 0x107]
     # The alive counter continues from the last frame actually sent.
     cmd = DB["TVAL_TORQUE_CMD"]
     assert cmd.decode(sent[0].data)[1] == 3

@@ -50,8 +50,10 @@ the tuning. Per side of the car (both sides alike, all N m and N per wheel):
    window's by at most ``settle_tol`` of it, or ``max_dwell_s`` have passed at
    :math:`w_1 = 1` (the variance ratio cannot see a mean that is still moving: an
    over-confident belief says there is nothing left to learn while :math:`\hat D` still
-   falls); stability from the cornering stiffnesses at the TVAL forces, with the
-   estimated peak friction :math:`\hat D` as the tyre's :math:`\mu`; availability, plus
+   falls); stability from the cornering stiffnesses at the TVAL forces, on the
+   belief's pessimistic side (:func:`stability_figures`: the most oversteering of the
+   tyre's :math:`\mu` at D's 5 % quantile, its mean and its 95 % quantile); availability
+   with the estimated peak friction :math:`\hat D` as the front tyre's, plus
    the requirement that the action's total force after the motor limits stays within
    ``max_force_error_n`` of the driver's demand; speed: the estimated speed is at least
    ``min_speed_m_s`` (below it a wheel past its peak spins up faster than a 100 Hz loop
@@ -283,7 +285,10 @@ class TvalDecision:
     rising: bool
     """Whether the counter went up this cycle (ramping towards TVAL)."""
     k_us: float
+    """K_us of the torques applied, U_veh, on the belief's pessimistic side
+    (:func:`stability_figures`; ``TVAL_SAFETY.K_US``)."""
     v_crit_m_s: float
+    """v_crit of the torques applied (``TVAL_SAFETY.V_CRIT``)."""
     force_front_n: float
     force_rear_n: float
     force_ref_n: float
@@ -371,7 +376,8 @@ def tval_step(
     action = tval_action(belief, ref, inputs.rear, state, setup)
     reg = regulate(belief, ref, action, state, setup)
     request, count, weight = input_management(reg, inputs, state, setup)
-    front_veh, rear_veh = blending(belief, ref, action, weight, setup.tuning)
+    front_veh, rear_veh, rear_force_n = blending(belief, ref, action, weight, setup.tuning)
+    k_us, v_crit = stability_figures(belief, ref, rear_force_n, setup.tuning)
     energy = reg.energy
     decision = TvalDecision(
         torques_nm=(action.front_nm, action.front_nm, action.rear_nm, action.rear_nm),
@@ -383,8 +389,8 @@ def tval_step(
         req_speed=reg.fast,
         req_active=request and inputs.allowed,
         rising=count > state.count,
-        k_us=reg.k_us,
-        v_crit_m_s=reg.v_crit_m_s,
+        k_us=k_us,
+        v_crit_m_s=v_crit,
         force_front_n=action.force_front_n,
         force_rear_n=action.force_rear_n,
         force_ref_n=ref.force_n,
@@ -639,7 +645,7 @@ def regulate(
     (:func:`availability_check`) and speed, :math:`\hat v \ge v_{min}`.
     """
     tuning = setup.tuning
-    k_us, v_crit, stable = stability_check(belief, ref, action.dcee, tuning)
+    k_us, v_crit, stable = stability_check(belief, ref, action, tuning)
     return Regulation(
         energy=energy_check(belief, action.dcee, state, tuning, setup.period_ns),
         stable=stable,
@@ -684,30 +690,51 @@ def energy_check(
 
 
 def stability_check(
-    belief: Belief, ref: Reference, dcee: DceeResult, tuning: TvalTuning
+    belief: Belief, ref: Reference, action: TvalAction, tuning: TvalTuning
 ) -> tuple[float, float, bool]:
     r"""Understeer gradient, critical speed and :math:`\tau_s` (eqs. undsteer, vcritical, vcrit).
 
     At the predicted forces :math:`F_{k+1|k}`: the rear force the belief predicts at the
-    horizon under the chosen action, the front force :math:`F_{ref} - F_r` that reacts,
-    each axle's stiffness :math:`2 C_\alpha` reduced for that force with
-    :math:`\mu = \max(\hat D, 0)`, and the predicted speed against :math:`v_{crit}`.
+    horizon under the chosen action and the front force :math:`F_{ref} - F_r` that
+    reacts (:func:`stability_figures`), and the predicted speed against :math:`v_{crit}`.
     """
-    d_hat = max(belief.peak_mu, 0.0)
+    dcee = action.dcee
+    k_us, v_crit = stability_figures(belief, ref, dcee.rear_force_n, tuning)
+    return k_us, v_crit, stability_ok(dcee.speed_m_s, k_us, v_crit)
+
+
+def stability_figures(
+    belief: Belief, ref: Reference, rear_force_n: float, tuning: TvalTuning
+) -> tuple[float, float]:
+    r"""Understeer gradient and critical speed at a rear force, on the pessimistic side.
+
+    Each axle's stiffness :math:`2 C_\alpha` reduced for its force with the friction
+    :math:`\mu` (eq. undsteer), for :math:`\mu` at the belief's lower bound of D, its
+    mean and its upper bound, and the smallest :math:`K_{us}` of the three (the most
+    oversteering) kept, with its :math:`v_{crit}`: a diffuse belief (after a reset) then
+    reads the critical speed of its low-grip side, not that of its mean. On a road of
+    friction :math:`\mu` the rear gives at most what the spin limit holds it at,
+    :math:`F_r = \mathrm{sign}(F)\min(|F|, s\,\mu F_{z,r})` with F = ``rear_force_n``
+    and s = :data:`SPIN_CUT`; the front reacts with :math:`F_{ref} - F_r`. (The
+    action's own force on the low-grip road would saturate the rear, and a saturated
+    rear has no lateral stiffness at any speed: the check would then forbid every probe
+    of the peak, which is what TVAL learns from.)
+    """
     fz_f, fz_r = ref.demand.fz_front_n, ref.demand.fz_rear_n
     c0_f = cornering_stiffness_n_rad(tuning.c1_per_rad, tuning.c2, tuning.fz0_n, fz_f)
     c0_r = cornering_stiffness_n_rad(tuning.c1_per_rad, tuning.c2, tuning.fz0_n, fz_r)
-    force_rear_pred = dcee.rear_force_n
-    c_f = 2.0 * reduced_cornering_stiffness_n_rad(
-        c0_f, d_hat, fz_f, ref.force_n - force_rear_pred, tuning.pacejka_n
-    )
-    c_r = 2.0 * reduced_cornering_stiffness_n_rad(
-        c0_r, d_hat, fz_r, force_rear_pred, tuning.pacejka_n
-    )
     load_f, load_r = ref.vehicle.static_axle_loads_n
-    k_us = understeer_gradient(load_f, load_r, c_f, c_r)
-    v_crit = critical_speed_m_s(k_us, ref.vehicle.wheelbase_m)
-    return k_us, v_crit, stability_ok(dcee.speed_m_s, k_us, v_crit)
+    bounds = belief.peak_mu_bounds or (belief.peak_mu_low, belief.peak_mu)
+    k_us = math.inf
+    for mu in (bounds[0], belief.peak_mu, bounds[1]):
+        d = max(mu, 0.0)
+        rear_n = math.copysign(min(abs(rear_force_n), SPIN_CUT * d * fz_r), rear_force_n)
+        c_f = 2.0 * reduced_cornering_stiffness_n_rad(
+            c0_f, d, fz_f, ref.force_n - rear_n, tuning.pacejka_n
+        )
+        c_r = 2.0 * reduced_cornering_stiffness_n_rad(c0_r, d, fz_r, rear_n, tuning.pacejka_n)
+        k_us = min(k_us, understeer_gradient(load_f, load_r, c_f, c_r))
+    return k_us, critical_speed_m_s(k_us, ref.vehicle.wheelbase_m)
 
 
 def availability_check(
@@ -758,21 +785,23 @@ def input_management(
 
 def blending(
     belief: Belief, ref: Reference, action: TvalAction, weight: float, tuning: TvalTuning
-) -> tuple[float, float]:
-    r"""U_veh's front and rear torque per wheel at :math:`w_1` = ``weight``.
+) -> tuple[float, float, float]:
+    r"""U_veh's front and rear torque per wheel at :math:`w_1` = ``weight``, and its rear force.
 
     Eq. linmapweight on the DCEE wheel, :math:`u_{veh,r} = w_1 u_{k,d} + (1 - w_1)
     u_{driver,r}`; the reactive wheel answers the blended rear torque, with feedback
     (:func:`reactive_wheel`), so the total force stays the driver's at every
     :math:`w_1` (blending the front torque too would not: the rear force is not linear
-    in its torque near the peak). At :math:`w_1 = 0` these are the driver's torques.
+    in its torque near the peak). At :math:`w_1 = 0` these are the driver's torques. The
+    rear force is the one expected from the rear torque (:func:`reactive_wheel`), for the
+    stability figures of what is applied.
     """
     driver = ref.demand.driver_nm
     rear_veh = blend(weight, action.rear_nm, driver[2])
     if weight > 0.0:
         forces = reactive_wheel(belief, ref, rear_veh, tuning, action.present)
-        return _clip(forces.front_nm, *torque_limits_nm(ref.vehicle)), rear_veh
-    return driver[0], rear_veh
+        return _clip(forces.front_nm, *torque_limits_nm(ref.vehicle)), rear_veh, forces.rear_n
+    return driver[0], rear_veh, reactive_wheel(belief, ref, rear_veh, tuning).rear_n
 
 
 def _clip(x: float, lo: float, hi: float) -> float:

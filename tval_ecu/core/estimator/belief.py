@@ -54,12 +54,16 @@ class Belief:
     weights :math:`W^i` (after a resampling: the resampled cloud, uniform weights);
     ``mean`` is the weighted mean of every row over the cloud before any resampling
     (the estimate's, paper eq. exp). The arrays belong to the estimator's state of that
-    step and are not written afterwards.
+    step and are not written afterwards. ``peak_mu_bounds`` are D's published 5 % and
+    95 % quantiles (:mod:`.filter`, step 5: rounded outwards, the prior's D range while
+    the belief is at the prior's edge); None where the cloud was built by hand, and
+    :attr:`peak_mu_low` is then D's lowest particle, which is never above them.
     """
 
     particles: FloatArray
     weights: FloatArray
     mean: FloatArray
+    peak_mu_bounds: tuple[float, float] | None = None
 
     def row(self, row: Row) -> FloatArray:
         """One row of the cloud (a view)."""
@@ -110,3 +114,10 @@ class Belief:
     def peak_mu(self) -> float:
         """The weighted mean D."""
         return float(self.mean[Row.D])
+
+    @property
+    def peak_mu_low(self) -> float:
+        """D's lower bound: its 5 % quantile (the class docstring)."""
+        if self.peak_mu_bounds is None:
+            return float(np.min(self.d)) if self.d.size else float(self.mean[Row.D])
+        return self.peak_mu_bounds[0]

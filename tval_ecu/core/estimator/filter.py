@@ -5,11 +5,23 @@ Augmented state per particle (paper eq. abssystdyn):
 :meth:`ParticleFilter.step` is one ECU cycle:
 
 1. **Retrogressive reset** (paper Algorithm retro): if the rain/light sensor's surface
-   state differs from the previous cycle's, the parameter rows and the weights go back
-   to their initial draws :math:`\Theta_0^i, w_0^i`; the vehicle states are kept.
+   state differs from the previous cycle's, or the previous cycle's change test (step 6)
+   fired, the parameter rows and the weights go back to their initial draws
+   :math:`\Theta_0^i, w_0^i`; the vehicle states are kept.
 2. **Prediction** with the 3-DOF model (:mod:`.model`) and the torques applied over the
    last cycle, plus Gaussian process noise on the states (the prediction model is
-   simpler than the car: no suspension, no pitch); parameters are piecewise constant.
+   simpler than the car: no suspension, no pitch). The parameters take a random walk
+   (diffusion), :math:`\theta \mathrel{+}= \sigma\sqrt{\Delta t}\,\varepsilon\,\theta`
+   for B, C and D (relative: a road's grip changes by a fraction of itself) and
+   :math:`\sigma\sqrt{\Delta t}\,\varepsilon` for E, reflected at the prior box, with
+   :math:`\sigma` = ``diffusion_per_sqrt_s`` (0.5 %/sqrt(s): a D known to 1 % is known to
+   3.2 % after 36 s in which nothing is learnt, 8.7 % after 5 min; 1 %/sqrt(s) cost the
+   learning cycles accuracy, as the walk also forgets what a cycle has just measured:
+   docs/estimator.md). Roads do change under a
+   car without a step the rain sensor sees (water film, temperature, dust and wear
+   along a road); without the walk a belief that has stopped learning keeps the width
+   it had when it last learnt, however long ago that was, and reads as knowledge the
+   filter no longer has. Abrupt changes are the resets' (steps 1 and 6).
 3. **Update** with the measurements that are fresh this cycle (paper eq. sysmod,
    :math:`y = x + V`, variances 0.2 (m/s)^2 for GNSS speed and 0.5 (rad/s)^2 per wheel);
    a missing one does not enter. Each measurement is first gated against the predicted
@@ -42,6 +54,25 @@ Augmented state per particle (paper eq. abssystdyn):
    resampling only adds noise to them): weighted means and variances of :math:`\chi`,
    the friction each axle used over the cycle, D's mean and standard deviation, and the
    maximum rear tyre force :math:`D F_{z,r}` per wheel with its variance :math:`S^2_k`.
+   D's bounds for safety functions are its weighted 5 % and 95 % quantiles, rounded
+   outwards to a 4,096th of D's range (:func:`~.smc.weighted_quantile_bounds`). The
+   belief is *at the prior's edge* when more than half its weight lies within 2 % of the
+   range of one bound of B, C, D or E (E's top, E <= 1, is a physical limit and does not
+   count): the truth may then lie outside the box, where no particle can follow, and
+   the bounds become the prior's whole D range.
+6. **Change test** (:func:`_change_test`): a road change the rain sensor does not see
+   shows in the wheel speeds as slip the belief does not predict. Page's CUSUM over the
+   normalised innovations of the axles' mean wheel speed, signed by the axle's force so
+   that less grip than believed counts up one sum and more grip the other, with drift
+   ``change_drift`` (k) and threshold ``change_threshold`` (h). For independent N(0, 1)
+   innovations, k = 0.5 and h = 12 give an average run length of about 10^6 cycles
+   between false alarms on one side (Siegmund's approximation,
+   :math:`(e^{2k(h + 1.166)} - 2k(h + 1.166) - 1) / (2k^2)`), about 5,000 s at the 10 ms
+   period for the two (the innovations of a model that is not the car are neither
+   independent nor N(0, 1): the bench measures the rate), and a shift of 1.5 standard
+   deviations is found in about :math:`h / (1.5 - k)` = 12 cycles. When either sum
+   passes h, the next step begins with the retrogressive reset of step 1 (and both sums
+   restart from 0); every reset restarts them.
 
 Robustness: a non-finite measurement is left out; particles whose prediction is not
 finite get zero weight; if every fresh measurement has been gated out for
@@ -66,6 +97,7 @@ from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
 from tval_ecu.core.estimator.smc import (
     add_log_likelihood,
     dot,
+    edge_mass,
     gather_columns,
     kernel_bandwidth,
     regularization_factor,
@@ -73,6 +105,7 @@ from tval_ecu.core.estimator.smc import (
     subsample_cov,
     systematic_resample,
     weighted_mean_var,
+    weighted_quantile_bounds,
 )
 from tval_ecu.core.noise import standard_exponential, standard_normal
 from tval_ecu.core.prior import PRIOR_BOX
@@ -92,6 +125,40 @@ _MOVE_HIGH = np.concatenate([_FINITE_HIGH, _BOX[PARAM_ROWS, 1]])
 COV_SAMPLE_SIZE = 1_000
 #: Row and column indices of the (7, 7) kernel factor's lower triangle, row by row.
 _TRIL = np.tril_indices(N_DIMS)
+#: The one-sided probability of D's published bounds: its 5 % and 95 % quantiles.
+BOUND_PROBABILITY = 0.05
+#: Bins of D's range in which its quantiles are found (:func:`~.smc.weighted_quantile_bounds`):
+#: 4,096 over [0.05, 1.6], 0.0004 each.
+QUANTILE_BINS = 4096
+#: The belief is at the prior's edge when more than :data:`EDGE_MASS` of its weight lies
+#: within :data:`EDGE_MARGIN` of the range from one bound of a parameter.
+EDGE_MARGIN = 0.02
+EDGE_MASS = 0.5
+#: Bounds of the box that are physical limits, not the prior's choice (low, high per
+#: parameter row B, C, D, E): E <= 1 (``tval_ecu/core/prior.py``). A belief there is
+#: not at the prior's edge.
+_PHYSICAL_BOUNDS = np.array([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 1.0]])
+#: Parameter rows whose diffusion is relative (B, C and D: positive and scale-free) or
+#: absolute (E, of order 1 and crossing zero).
+_RELATIVE_DIFFUSION = np.array([1.0, 1.0, 1.0, 0.0])
+#: An axle enters the change test only while its estimated friction is at least this
+#: (in either direction): below it the slip, and with it the test, says nothing of D.
+CHANGE_MIN_MU = 0.02
+#: The change test runs only while D's standard deviation is at most this fraction of its
+#: mean: a belief still learning follows the data by itself, and the innovations of a
+#: diffuse cloud (a mixture whose mean moves as it learns) are neither centred nor
+#: independent.
+CHANGE_MAX_REL_STD = 0.1
+#: The change test's innovations are clipped to this many standard deviations (a
+#: Huber-type CUSUM): a short transient the model does not follow (a torque step) adds at
+#: most this much per cycle, where a change of the road shifts every cycle's innovation.
+CHANGE_CLIP_SD = 3.0
+#: Time constant (s) of the slow mean of the innovations that the change test is taken
+#: about (:func:`_change_test`).
+CHANGE_BIAS_TIME_S = 2.0
+#: The change test runs only at or above this estimated speed (m/s): below it the slip,
+#: a difference of two nearly equal speeds over a small one, is dominated by noise.
+CHANGE_MIN_SPEED_M_S = 5.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -106,6 +173,9 @@ class EstimatorParams:
     process_sd_omega_rad_s: float = 0.05
     gate_sigma: float = 6.0
     reinit_after_steps: int = 50
+    diffusion_per_sqrt_s: float = 0.005
+    change_drift: float = 0.5
+    change_threshold: float = 12.0
 
     def __post_init__(self) -> None:
         if self.n_particles < 10:
@@ -116,14 +186,17 @@ class EstimatorParams:
             "gnss_variance_m2_s2",
             "wheel_speed_variance_rad2_s2",
             "gate_sigma",
+            "change_threshold",
         ):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} = {value} must be > 0")
-        for name in ("process_sd_v_m_s", "process_sd_omega_rad_s"):
+        for name in ("process_sd_v_m_s", "process_sd_omega_rad_s", "diffusion_per_sqrt_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
                 raise ValueError(f"{name} = {value} must be >= 0")
+        if not (math.isfinite(self.change_drift) and self.change_drift >= 0.0):
+            raise ValueError(f"change_drift = {self.change_drift} must be >= 0")
         if self.reinit_after_steps < 1:
             raise ValueError(f"reinit_after_steps = {self.reinit_after_steps} must be >= 1")
 
@@ -148,6 +221,10 @@ class Estimate:
     mu_rear: float
     peak_mu: float
     peak_mu_std: float
+    peak_mu_p05: float
+    """D's 5 % quantile (rounded down; the prior's lowest D at the prior's edge)."""
+    peak_mu_p95: float
+    """D's 95 % quantile (rounded up; the prior's highest D at the prior's edge)."""
     fz_front_n: float
     fz_rear_n: float
     fmax_rear_mean_n: float
@@ -158,6 +235,12 @@ class Estimate:
     reinitialised: bool
     retro_reset: bool
     rejected_measurements: int
+    prior_edge: bool
+    """The belief is at the prior's edge (module docstring, step 5)."""
+    change_detected: bool
+    """The change test fired this cycle (module docstring, step 6): the next resets."""
+    change_statistic: float
+    """The larger of the two CUSUM sums after this cycle (>= 0)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -171,6 +254,31 @@ class FilterCounters:
     rejected_measurements: int = 0
     mh_accepted: int = 0
     mh_proposed: int = 0
+    prior_edge_events: int = 0
+    """Cycles at which the belief reached the prior's edge (was not there the cycle before)."""
+    change_detections: int = 0
+
+
+class ChangeTest(NamedTuple):
+    """The change test between two cycles (module docstring, step 6; :func:`_change_test`)."""
+
+    plus: float = 0.0
+    """S+: the CUSUM sum of less grip than believed."""
+    minus: float = 0.0
+    """S-: the CUSUM sum of more grip than believed."""
+    bias: float = 0.0
+    """m: the slow mean of the innovations that the sums are taken about."""
+    cycles: int = 0
+    """Cycles the test has run since it last (re)started (its warm-up)."""
+    pattern: int = 0
+    """Which axles were in the test and in which direction their force acted."""
+
+    def restarted(self) -> ChangeTest:
+        """The test stopped: the sums at 0 and a new warm-up, the slow mean kept."""
+        return ChangeTest(bias=self.bias, pattern=self.pattern)
+
+
+_NEW_TEST = ChangeTest()
 
 
 @dataclass(frozen=True, slots=True)
@@ -202,6 +310,12 @@ class FilterState:
     """The estimated acceleration of the last step (its loads are this step's)."""
     gated_steps: int = 0
     """Steps in a row in which every fresh measurement was gated out."""
+    change: ChangeTest = _NEW_TEST
+    """The change test's state (step 6, :func:`_change_test`)."""
+    change_pending: bool = False
+    """The last step's change test fired: this step begins with the reset."""
+    at_edge: bool = False
+    """The last step's belief was at the prior's edge."""
 
     @classmethod
     def unstarted(cls, rng: np.random.Generator) -> FilterState:
@@ -259,6 +373,7 @@ class ParticleFilter:
         self._normals = np.empty((N_DIMS, n), dtype=np.float32)
         self._exponentials = np.empty(n, dtype=np.float32)
         self._accepted = np.empty(n, dtype=np.bool_)
+        self._bins = np.empty(QUANTILE_BINS)
 
     def _generator(self, rng_state: Mapping[str, Any]) -> np.random.Generator:
         """The scratch generator of this state's kind, set to the state's position."""
@@ -329,12 +444,15 @@ class ParticleFilter:
 
     # -- one cycle ----------------------------------------------------------------------
 
-    def _gate(self, meas: Measurements, cloud: _Cloud) -> tuple[list[_Item], int]:
-        r"""The fresh measurements that pass the gate, and how many did not.
+    def _gate(
+        self, meas: Measurements, cloud: _Cloud
+    ) -> tuple[list[_Item], int, tuple[FloatArray, FloatArray] | None]:
+        r"""The fresh measurements that pass the gate, how many did not, and the prediction.
 
         A measurement is gated out when it is not finite or lies more than
         ``gate_sigma`` predictive standard deviations :math:`\sqrt{r + \sigma^2_x}` from
-        the predicted weighted mean.
+        the predicted weighted mean. The prediction's weighted mean and variance of the
+        state rows are returned too (None: no fresh measurement).
         """
         p = self.params
         items: list[_Item] = []
@@ -345,14 +463,14 @@ class ParticleFilter:
                 row = Row.OMEGA_FRONT if i < 2 else Row.OMEGA_REAR
                 items.append((row, y, p.wheel_speed_variance_rad2_s2))
         if not items:
-            return [], 0
+            return [], 0, None
         mean, var = weighted_mean_var(cloud.x[STATE_ROWS], cloud.weights)
         used = [
             (row, y, r)
             for row, y, r in items
             if math.isfinite(y) and abs(y - mean[row]) <= p.gate_sigma * math.sqrt(r + var[row])
         ]
-        return used, len(items) - len(used)
+        return used, len(items) - len(used), (mean, var)
 
     def _move(self, x: FloatArray, pending: _PendingMove, rng: np.random.Generator) -> int:
         """The previous step's move of its resampled cloud, in place; the accepted count."""
@@ -370,6 +488,7 @@ class ParticleFilter:
         torque_rear_nm: float,
         dt_s: float,
         rain_state: str | None,
+        change_test: bool = True,
     ) -> tuple[Estimate, FilterState]:
         """One cycle (module docstring) from ``state``, which is not written.
 
@@ -385,6 +504,8 @@ class ParticleFilter:
             Time since the last step (s).
         rain_state
             The rain/light sensor's surface state (None: not available).
+        change_test
+            Whether the change test runs this cycle (step 6); off, its sums restart.
 
         Returns
         -------
@@ -396,13 +517,14 @@ class ParticleFilter:
         rng = self._generator(state.rng_state)
         cloud = _Cloud(state.particles.copy(), state.log_weights.copy(), state.weights)
         accepted = 0 if state.pending is None else self._move(cloud.x, state.pending, rng)
-        retro = rain_state is not None and state.rain_state not in (None, rain_state)
+        rain_change = rain_state is not None and state.rain_state not in (None, rain_state)
+        retro = rain_change or state.change_pending
         if retro:
             self._reset(cloud, state.theta0)
         fz_f, fz_r = self.model.wheel_loads_n(state.accel_m_s2)
         torques = (torque_front_nm, torque_rear_nm)
         pred = self._predict(cloud.x, torques, (fz_f, fz_r), dt_s, rng)
-        items, rejected = self._gate(meas, cloud)
+        items, rejected, predicted = self._gate(meas, cloud)
         target = _quadratic_target(items)
         ll = log_likelihood(cloud.x, *target, _FINITE_LOW, _FINITE_HIGH)  # -inf: not finite
         # Steps in a row in which every fresh measurement was gated out.
@@ -416,6 +538,14 @@ class ParticleFilter:
             pred = self.model.predict(cloud.x.copy(), *torques, fz_f, fz_r, 0.0, self._pred)
             ess = float(self.params.n_particles)
         moments = _Moments.of(cloud, pred, fz_f, fz_r)
+        bounds, at_edge = self._bounds(cloud)
+        test = state.change.restarted() if retro or lost else state.change
+        if change_test:
+            test = _change_test(test, items, predicted, moments, (self.params, dt_s))
+        else:
+            test = test.restarted()
+        statistic = max(test.plus, test.minus)
+        detected = statistic > self.params.change_threshold
         pending = None if lost else self._resample(cloud, ess, (ll, target), moments, rng)
         c = state.counters
         counters = FilterCounters(
@@ -426,13 +556,27 @@ class ParticleFilter:
             rejected_measurements=c.rejected_measurements + rejected,
             mh_accepted=c.mh_accepted + accepted,
             mh_proposed=c.mh_proposed + (0 if state.pending is None else cloud.x.shape[1]),
+            prior_edge_events=c.prior_edge_events + (at_edge and not state.at_edge),
+            change_detections=c.change_detections + detected,
         )
         rain = rain_state if rain_state is not None else state.rain_state
         after = FilterState(
             cloud.x, cloud.log_weights, cloud.weights, state.theta0, rng.bit_generator.state,
             counters, True, pending, rain, moments.accel_m_s2, gated,
+            test.restarted() if detected else test, detected, at_edge,
         )  # fmt: skip
-        return moments.estimate(cloud, ess, pending is not None, lost, retro, rejected), after
+        events = _Events(pending is not None, lost, retro, rejected, at_edge, detected, statistic)
+        return moments.estimate(cloud, ess, bounds, events), after
+
+    def _bounds(self, cloud: _Cloud) -> tuple[tuple[float, float], bool]:
+        """D's published bounds and whether the belief is at the prior's edge (step 5)."""
+        w = cloud.weights
+        at_edge = edge_mass(cloud.x[PARAM_ROWS], w, _BOX[PARAM_ROWS], EDGE_MARGIN, _PHYSICAL_BOUNDS)
+        d_low, d_high = _BOX[Row.D]
+        if at_edge > EDGE_MASS:
+            return (float(d_low), float(d_high)), True
+        d = cloud.x[Row.D]
+        return weighted_quantile_bounds(d, w, d_low, d_high, BOUND_PROBABILITY, self._bins), False
 
     def _update(self, cloud: _Cloud, ll: FloatArray, lost: bool) -> float | None:
         r"""The weights' update with this cycle's log-likelihood, in ``cloud``; the ESS.
@@ -464,6 +608,10 @@ class ParticleFilter:
         if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
             eps = standard_normal(rng, self._normals[STATE_ROWS])
             _add_state_noise(x, eps, self._process_sd)
+        if p.diffusion_per_sqrt_s > 0.0 and dt_s > 0.0:
+            eps = standard_normal(rng, self._normals[PARAM_ROWS])
+            sd = p.diffusion_per_sqrt_s * math.sqrt(dt_s)
+            _diffuse(x[PARAM_ROWS], eps, (sd, _RELATIVE_DIFFUSION), _BOX[PARAM_ROWS])
         return pred
 
     def _resample(
@@ -518,36 +666,120 @@ class _Moments:
         return cls(mean, var, mu_front, mu_rear, accel, fz_f, fz_r)
 
     def estimate(
-        self,
-        cloud: _Cloud,
-        ess: float,
-        resampled: bool,
-        reinitialised: bool,
-        retro_reset: bool,
-        rejected: int,
+        self, cloud: _Cloud, ess: float, bounds: tuple[float, float], events: _Events
     ) -> Estimate:
         """The :class:`Estimate` (paper eq. exp), with the cloud after any resampling."""
         d_mean, d_var = float(self.mean[Row.D]), float(self.var[Row.D])
         fz_r = self.fz_rear_n
         return Estimate(
-            belief=Belief(cloud.x, cloud.weights, self.mean),
+            belief=Belief(cloud.x, cloud.weights, self.mean, bounds),
             mean=self.mean,
             var=self.var,
             mu_front=self.mu_front,
             mu_rear=self.mu_rear,
             peak_mu=d_mean,
             peak_mu_std=math.sqrt(d_var),
+            peak_mu_p05=bounds[0],
+            peak_mu_p95=bounds[1],
             fz_front_n=self.fz_front_n,
             fz_rear_n=fz_r,
             fmax_rear_mean_n=d_mean * fz_r,
             fmax_rear_var_n2=d_var * fz_r * fz_r,
             accel_m_s2=self.accel_m_s2,
             ess=ess,
-            resampled=resampled,
-            reinitialised=reinitialised,
-            retro_reset=retro_reset,
-            rejected_measurements=rejected,
+            resampled=events.resampled,
+            reinitialised=events.reinitialised,
+            retro_reset=events.retro_reset,
+            rejected_measurements=events.rejected,
+            prior_edge=events.prior_edge,
+            change_detected=events.change_detected,
+            change_statistic=events.change_statistic,
         )
+
+
+class _Events(NamedTuple):
+    """What happened in one step, as the :class:`Estimate` reports it."""
+
+    resampled: bool
+    reinitialised: bool
+    retro_reset: bool
+    rejected: int
+    prior_edge: bool
+    change_detected: bool
+    change_statistic: float
+
+
+def _change_test(
+    test: ChangeTest,
+    items: list[_Item],
+    predicted: tuple[FloatArray, FloatArray] | None,
+    moments: _Moments,
+    settings: tuple[EstimatorParams, float],
+) -> ChangeTest:
+    r"""The change test's state after this step (module docstring, step 6).
+
+    Per axle j with :math:`|\hat\mu_j| \ge \mu_{min}` (:data:`CHANGE_MIN_MU`) and
+    :math:`n_j \ge 1` fresh wheel speeds that passed the gate, the normalised innovation
+    of their mean, signed so that it is positive when the wheels slip more than the
+    belief predicts (less grip):
+
+    .. math::
+
+        g_j = \operatorname{sign}(\hat\mu_j)\,
+              \frac{\bar y_j - \hat\omega_j}{\sqrt{r / n_j + \sigma^2_{\omega_j}}},
+        \qquad z = \frac{1}{\sqrt{J}} \sum_j g_j
+
+    with :math:`\hat\omega_j, \sigma^2_{\omega_j}` the prediction's weighted mean and
+    variance. The model is not the car: its innovations have a bias that moves slowly
+    with the driving (a few tenths of a standard deviation on the bench's plant), and a
+    test about zero would count it up to a false alarm every few seconds. So the test
+    is taken about their slow mean m, an exponential average over
+    :data:`CHANGE_BIAS_TIME_S` (:math:`m \gets m + (\Delta t / \tau)(z - m)`, after the
+    sums' update): a change of the road moves the innovations at once, the bias does not.
+    With :math:`e = \mathrm{clip}(z - m, \pm` :data:`CHANGE_CLIP_SD`:math:`)`, Page's two
+    one-sided sums with drift k, :math:`S^+ \gets \max(0, S^+ + e - k)`,
+    :math:`S^- \gets \max(0, S^- - e - k)`, held at 0 for the first :math:`\tau` of
+    cycles after the test (re)starts, while m learns the bias of the present driving.
+    The bias depends on how the car is driven, so the test restarts (a new warm-up,
+    m kept) whenever the axles in it or the direction of their force change (driving to
+    braking); it stops (the same restart) below :data:`CHANGE_MIN_SPEED_M_S` and while
+    D is not yet known to :data:`CHANGE_MAX_REL_STD`. A step without an axle in the
+    test leaves everything as it is. ``settings`` are the filter's settings (k) and
+    the step's length :math:`\Delta t`.
+    """
+    params, dt_s = settings
+    d_mean, d_var = float(moments.mean[Row.D]), float(moments.var[Row.D])
+    known = math.sqrt(d_var) <= CHANGE_MAX_REL_STD * d_mean
+    if not (known and moments.mean[Row.SPEED] >= CHANGE_MIN_SPEED_M_S):
+        return test.restarted()
+    if predicted is None:
+        return test
+    mean, var = predicted
+    mus = ((Row.OMEGA_FRONT, moments.mu_front), (Row.OMEGA_REAR, moments.mu_rear))
+    total, axles, pattern = 0.0, 0, 0
+    for place, (row, mu) in enumerate(mus):
+        ys = [(y, r) for r_row, y, r in items if r_row == row]
+        if not ys or abs(mu) < CHANGE_MIN_MU:
+            continue
+        n = len(ys)
+        y_bar = sum(y for y, _ in ys) / n
+        sd = math.sqrt(ys[0][1] / n + float(var[row]))
+        total += math.copysign((y_bar - float(mean[row])) / sd, mu)
+        axles += 1
+        pattern += (1 if mu > 0.0 else 2) * 3**place
+    if axles == 0:
+        return test
+    if pattern != test.pattern:
+        test = ChangeTest(bias=test.bias, pattern=pattern)
+    z = total / math.sqrt(axles)
+    e = min(max(z - test.bias, -CHANGE_CLIP_SD), CHANGE_CLIP_SD)
+    k = params.change_drift
+    gain = min(dt_s / CHANGE_BIAS_TIME_S, 1.0)
+    bias = test.bias + gain * (z - test.bias)
+    if test.cycles * gain < 1.0:  # warming up: m is learning the bias
+        return ChangeTest(0.0, 0.0, bias, test.cycles + 1, pattern)
+    plus, minus = max(0.0, test.plus + e - k), max(0.0, test.minus - e - k)
+    return ChangeTest(plus, minus, bias, test.cycles, pattern)
 
 
 _Item = tuple[int, float, float]
@@ -630,6 +862,30 @@ def _add_state_noise(x: FloatArray, eps: npt.NDArray[np.float32], sd: FloatArray
         s = sd[r]
         for i in range(x.shape[1]):
             x[r, i] += s * np.float64(eps[r, i])
+
+
+@jit.kernel
+def _diffuse(
+    x: FloatArray,
+    eps: npt.NDArray[np.float32],
+    sd: tuple[float, FloatArray],
+    box: FloatArray,
+) -> None:
+    r"""The parameters' random walk (module docstring, step 2), in place, inside the box.
+
+    :math:`\theta_{r,i} \mathrel{+}= \sigma \varepsilon_{r,i} (\theta_{r,i})^{[r\ relative]}`
+    (``sd`` is :math:`\sigma` and the per-row flag, 1.0 relative, 0.0 absolute), a step
+    across a bound of ``box`` (rows' low, high) reflected back into it.
+    """
+    s, relative = sd
+    for r in range(x.shape[0]):
+        lo, hi, rel = box[r, 0], box[r, 1], relative[r]
+        for i in range(x.shape[1]):
+            v = x[r, i]
+            v += s * np.float64(eps[r, i]) * (rel * v + (1.0 - rel))
+            v = 2.0 * lo - v if v < lo else v
+            v = 2.0 * hi - v if v > hi else v
+            x[r, i] = min(max(v, lo), hi)
 
 
 class MoveKernel(NamedTuple):

@@ -362,3 +362,99 @@ def _cholesky_lower(cov: FloatArray, floor_sd: FloatArray, out: FloatArray) -> b
                 a -= out[i, k] * out[j, k]
             out[i, j] = a / out[j, j]
     return True
+
+
+def weighted_quantile_bounds(
+    values: FloatArray, weights: FloatArray, low: float, high: float, q: float, bins: FloatArray
+) -> tuple[float, float]:
+    r"""The weighted q and 1 - q quantiles of ``values`` in [low, high], rounded outwards.
+
+    With the range cut into ``len(bins)`` equal bins of width :math:`\Delta` and
+    :math:`W_b` the weight in bin b (values outside [low, high] counted in the end bins),
+    the lower bound is the lower edge of the first bin at which the cumulative weight
+    reaches q and the upper bound the upper edge of the bin at which it reaches 1 - q:
+
+    .. math::
+
+        \underline{x} = \text{low} + \Delta \min\{b : \textstyle\sum_{c \le b} W_c \ge q\},
+        \qquad
+        \overline{x} = \text{low} + \Delta (1 + \min\{b : \textstyle\sum_{c \le b} W_c
+        \ge 1 - q\})
+
+    so :math:`\underline{x} \le x_q` and :math:`\overline{x} \ge x_{1-q}` (the exact
+    weighted quantiles), each within one bin. One pass over the particles and one over
+    the bins, where a sort would cost :math:`N \log N`. ``bins`` is scratch space (its
+    contents are overwritten); ``weights`` must sum to 1.
+    """
+    out = np.empty(2)
+    _quantile_bounds(values, weights, (low, high, q), bins, out)
+    return float(out[0]), float(out[1])
+
+
+@jit.kernel
+def _quantile_bounds(
+    x: FloatArray,
+    w: FloatArray,
+    spec: tuple[float, float, float],
+    bins: FloatArray,
+    out: FloatArray,
+) -> None:
+    low, high, q = spec
+    nb = bins.shape[0]
+    for b in range(nb):
+        bins[b] = 0.0
+    scale = nb / (high - low)
+    for i in range(x.shape[0]):
+        f = (x[i] - low) * scale
+        b = int(f) if f > 0.0 else 0
+        bins[min(b, nb - 1)] += w[i]
+    width = (high - low) / nb
+    lower, upper = 0, nb - 1
+    found = False
+    total = 0.0
+    for b in range(nb):
+        total += bins[b]
+        if not found and total >= q:
+            lower, found = b, True
+        if total >= 1.0 - q:
+            upper = b
+            break
+    out[0] = low + width * lower
+    out[1] = min(low + width * (upper + 1), high)
+
+
+def edge_mass(
+    params: FloatArray, weights: FloatArray, box: FloatArray, margin: float, closed: FloatArray
+) -> float:
+    r"""The largest weight of the cloud within ``margin`` of one edge of the box.
+
+    For each row r of ``params`` (its (n, N) parameter rows) and each of its bounds
+    :math:`[l_r, h_r]` (``box``, (n, 2)), the weight of the particles with
+    :math:`x_r < l_r + m (h_r - l_r)` and with :math:`x_r > h_r - m (h_r - l_r)`,
+    m = ``margin``; returns the largest of these 2n sums. A bound with ``closed`` set
+    (row r's low, high: (n, 2), 1.0) is a physical limit rather than the prior's choice,
+    and is not counted.
+    """
+    return float(_edge_mass(params, weights, box, margin, closed))
+
+
+@jit.kernel
+def _edge_mass(
+    x: FloatArray, w: FloatArray, box: FloatArray, margin: float, closed: FloatArray
+) -> float:
+    top = 0.0
+    for r in range(x.shape[0]):
+        lo, hi = box[r, 0], box[r, 1]
+        band = margin * (hi - lo)
+        near_lo, near_hi = lo + band, hi - band
+        below = 0.0
+        above = 0.0
+        for i in range(x.shape[1]):
+            v = x[r, i]
+            below += w[i] if v < near_lo else 0.0
+            above += w[i] if v > near_hi else 0.0
+        if closed[r, 0] == 0.0:
+            top = max(top, below)
+        if closed[r, 1] == 0.0:
+            top = max(top, above)
+    return top

@@ -28,9 +28,11 @@ from tval_ecu.core.controller.tval import (
     TvalSetup,
     TvalState,
     delta_p_steps,
+    reference,
     release_steps,
     settle_steps,
     settling,
+    stability_figures,
     tval_step,
 )
 from tval_ecu.core.estimator.belief import Belief, Row
@@ -565,3 +567,45 @@ def test_energy_switch_waits_for_d_to_settle_for_at_most_max_dwell():
     # 1 % per window (twice the tolerance) never settles: released at max_dwell_s.
     assert release_dwell([0.5] * 300) == release
     assert release_dwell([0.5 * 1.01 ** (k // window) for k in range(300)]) == max_dwell
+
+
+def test_stability_figures_take_the_most_oversteering_side_of_the_belief():
+    # A diffuse belief (after a reset) with its mean at 0.9: driving the rear hard, the
+    # lower bound of D leaves the rear less lateral stiffness than the mean does, so
+    # the critical speed is that of the low-grip side, below the mean's.
+    x, w = belief(d=0.9)
+    demand = Demand(1.0, driver_torques(1.0), FZ_F, FZ_R)
+    ref = reference(Belief(x, w, x @ w), demand, VEHICLE)
+    rear_n = 0.28 * FZ_R
+    at = {}
+    for name, bounds in (("mean", (0.9, 0.9)), ("diffuse", (0.3, 1.5))):
+        at[name] = stability_figures(Belief(x, w, x @ w, bounds), ref, rear_n, TUNING)
+    assert at["diffuse"][0] < at["mean"][0]
+    assert at["diffuse"][1] < at["mean"][1]
+    assert math.isfinite(at["diffuse"][1])
+    # The figure is the smallest K_us over the bounds and the mean, whichever it is.
+    for bounds in ((0.3, 1.5), (0.85, 0.95)):
+        k_us, _ = stability_figures(Belief(x, w, x @ w, bounds), ref, rear_n, TUNING)
+        each = [
+            stability_figures(Belief(x, w, x @ w, (mu, mu)), ref, rear_n, TUNING)[0]
+            for mu in (*bounds, 0.9)
+        ]
+        assert k_us == min(each)
+
+
+def test_the_published_stability_figures_are_those_of_the_torques_applied():
+    # Driver only (w1 = 0): K_us and v_crit are those of the driver's rear torque, not
+    # of the TVAL action the controller would take.
+    x, w = belief(d=0.5)
+    decision, _ = step(x, w, TvalState(), a_ref=1.0, allowed=False)
+    assert decision.blend_weight == 0.0
+    b = Belief(x, w, x @ w)
+    ref = reference(b, Demand(1.0, driver_torques(1.0), FZ_F, FZ_R), VEHICLE)
+    mean = x @ w
+    mean[Row.D] = 0.5
+    b = Belief(x, w, mean)
+    rear_n = (driver_torques(1.0)[2] - VEHICLE.rolling_resistance_coeff * VEHICLE.radius_m * FZ_R
+              - ref.inertia_nm) / VEHICLE.radius_m  # fmt: skip
+    k_us, v_crit = stability_figures(b, ref, min(rear_n, 0.5 * FZ_R), TUNING)
+    assert decision.k_us == pytest.approx(k_us)
+    assert decision.v_crit_m_s == pytest.approx(v_crit)

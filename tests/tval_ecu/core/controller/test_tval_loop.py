@@ -17,6 +17,7 @@ from sim_bench.scenario import load_scenario
 from tval_ecu.config import default_config, with_particles, with_policy
 from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.messages import Mode
+from tval_ecu.core.prior import PRIOR_BOX
 
 SCENARIO = load_scenario("short-mixed")
 VEHICLE = SCENARIO.vehicle
@@ -154,7 +155,8 @@ def test_learning_figures_on_a_hand_made_series():
     assert c["t_end_s"] == pytest.approx(2.0)
     assert c["identified_after_full_s"] == pytest.approx(0.1)
     assert c["d_error_end_pct"] == pytest.approx(2.0)
-    prior_std = (1.6 - 0.2) / np.sqrt(12.0) * 4000.0
+    d_lo, d_hi = PRIOR_BOX["D"]
+    prior_std = (d_hi - d_lo) / np.sqrt(12.0) * 4000.0
     assert c["fmax_rear_std_reduction_pct"] == pytest.approx(100.0 * (1 - 10.0 / prior_std))
     # Calibration: the force error 0.01 x 4,000 N = 40 N against a 10 N standard deviation.
     assert c["fmax_rear_error_n"] == pytest.approx(40.0)

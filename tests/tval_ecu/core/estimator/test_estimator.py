@@ -541,11 +541,10 @@ def test_estimator_flags_reach_the_ecu_status():
     # The stability figures of the TVAL action: free-rolling car, understeering.
     assert out.safety.valid and out.safety.k_us is not None and out.safety.k_us > 0.0
     assert out.safety.v_crit_m_s == math.inf
-    peak_mu, peak_std = out.estimate.peak_mu, out.estimate.peak_mu_std
-    assert peak_mu is not None and peak_std is not None
-    d_low = peak_mu - 1.645 * peak_std
+    d_low = out.bounds.peak_mu_p05  # D's 5 % quantile as TVAL_BOUNDS carries it
+    assert out.bounds.valid and d_low is not None
     assert out.safety.stop_dist_min_m == pytest.approx(
-        min(20.0**2 / (2 * 9.81 * max(d_low, 0.05)), 800.0), rel=0.01
+        20.0**2 / (2 * 9.81 * max(d_low, 0.05)), rel=0.01
     )
     # The ranges are the DBC's, given with the parameters: a DBC whose STOP_DIST_MIN ends
     # at 10 m has the figure clipped there.
