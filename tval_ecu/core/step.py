@@ -66,6 +66,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
+from typing import TypedDict
 
 import numpy as np
 
@@ -587,8 +588,9 @@ def _published(
         d_{min} = \left\lceil \frac{\hat v^2}{2 g \max(\lfloor D_{05} \rfloor,\ \mu_{min})}
                   \right\rceil
 
-    The critical speed and the understeer gradient are those of the TVAL action (SNA
-    while no controller decision exists); an understeering car has no critical speed
+    The critical speed and the understeer gradient are those of the torques applied, on
+    the belief's pessimistic side (:attr:`TvalDecision.k_us`; SNA while no controller
+    decision exists); an understeering car has no critical speed
     (UNLIMITED).
     """
     if est is None or not valid:
@@ -806,7 +808,6 @@ def ecu_step(
     decision, tval_state = _controller(r, est, state, params, degraded or tx_fault)
     if probe is not None:
         probe()
-    reinit_until, rejected_until, retro_until, change_until = _event_flags(state, est, t)
     blended = _blended(r.target, decision)
     torques, new_state = arbitrate(t, blended, r.sensors_ok, state, params, r.brake)
     new_state = replace(
@@ -814,11 +815,7 @@ def ecu_step(
         estimator=filter_state,
         mode=_tval_mode(new_state.mode, decision, params.policy),
         tval=tval_state,
-        tval_quiet_cycles=(
-            0
-            if decision is not None and decision.blend_weight > 0.0
-            else min(state.tval_quiet_cycles + 1, CHANGE_TEST_QUIET_NS // params.period_ns)
-        ),
+        tval_quiet_cycles=_quiet_cycles(state, decision, params),
         applied_nm=r.applied,
         frozen=r.frozen,
         wheels=r.wheels,
@@ -826,10 +823,7 @@ def ecu_step(
         clean_run=clean_run,
         degraded=degraded,
         tx_flag_until_ns=tx_until,
-        reinit_flag_until_ns=reinit_until,
-        rejected_flag_until_ns=rejected_until,
-        retro_flag_until_ns=retro_until,
-        change_flag_until_ns=change_until,
+        **_event_flags(state, est, t),
     )
     estimate, safety, learning, bounds = _published(est, decision, r.sensors_ok, params.ranges)
     faults = _Faults(
@@ -843,10 +837,9 @@ def ecu_step(
         tx=tx_fault,
     )
     ess = None if est is None else est.ess
-    prior_edge = est is not None and est.prior_edge
     outputs = EcuOutputs(
         torque_cmd=TorqueCommand(torques),
-        status=_status(new_state, decision, faults, r.brake, prior_edge, t),
+        status=_status(new_state, decision, faults, r.brake, est is not None and est.prior_edge, t),
         estimate=estimate,
         safety=safety,
         diag=TvalDiag(h.step_time_us, h.overrun_count, ess, h.rx_fault_count),
@@ -858,25 +851,38 @@ def ecu_step(
     return outputs, new_state
 
 
-def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> tuple[int, int, int, int]:
+def _quiet_cycles(state: EcuState, decision: TvalDecision | None, params: EcuParams) -> int:
+    """Cycles without TVAL after this one, counted up to :data:`CHANGE_TEST_QUIET_NS`'s."""
+    if decision is not None and decision.blend_weight > 0.0:
+        return 0
+    return min(state.tval_quiet_cycles + 1, CHANGE_TEST_QUIET_NS // params.period_ns)
+
+
+class _EventFlags(TypedDict):
+    """The :class:`EcuState` fields of the estimator events' flags (:func:`_event_flags`)."""
+
+    reinit_flag_until_ns: int
+    rejected_flag_until_ns: int
+    retro_flag_until_ns: int
+    change_flag_until_ns: int
+
+
+def _event_flags(state: EcuState, est: Estimate | None, t_ns: int) -> _EventFlags:
     """Until when the estimator events' flags show, :data:`EVENT_FLAG_NS` after each.
 
-    Returns the ends for a re-initialisation, a rejected measurement, a retrogressive
-    reset and a road change detected from the innovations.
+    The ends for a re-initialisation, a rejected measurement, a retrogressive reset and a
+    road change detected from the innovations.
     """
-    reinit, rejected, retro, change = (
-        state.reinit_flag_until_ns,
-        state.rejected_flag_until_ns,
-        state.retro_flag_until_ns,
-        state.change_flag_until_ns,
+    until = t_ns + EVENT_FLAG_NS
+    e = est
+    return _EventFlags(
+        reinit_flag_until_ns=until if e and e.reinitialised else state.reinit_flag_until_ns,
+        rejected_flag_until_ns=(
+            until if e and e.rejected_measurements else state.rejected_flag_until_ns
+        ),
+        retro_flag_until_ns=until if e and e.retro_reset else state.retro_flag_until_ns,
+        change_flag_until_ns=until if e and e.change_detected else state.change_flag_until_ns,
     )
-    if est is not None:
-        until = t_ns + EVENT_FLAG_NS
-        reinit = until if est.reinitialised else reinit
-        rejected = until if est.rejected_measurements else rejected
-        retro = until if est.retro_reset else retro
-        change = until if est.change_detected else change
-    return reinit, rejected, retro, change
 
 
 @dataclass(frozen=True, slots=True)

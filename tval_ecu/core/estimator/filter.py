@@ -539,33 +539,21 @@ class ParticleFilter:
             ess = float(self.params.n_particles)
         moments = _Moments.of(cloud, pred, fz_f, fz_r)
         bounds, at_edge = self._bounds(cloud)
-        test = state.change.restarted() if retro or lost else state.change
+        test = state.change.restarted() if retro or lost or not change_test else state.change
         if change_test:
             test = _change_test(test, items, predicted, moments, (self.params, dt_s))
-        else:
-            test = test.restarted()
         statistic = max(test.plus, test.minus)
         detected = statistic > self.params.change_threshold
         pending = None if lost else self._resample(cloud, ess, (ll, target), moments, rng)
-        c = state.counters
-        counters = FilterCounters(
-            steps=c.steps + 1,
-            resamples=c.resamples + (pending is not None),
-            reinits=c.reinits + lost,
-            retro_resets=c.retro_resets + retro,
-            rejected_measurements=c.rejected_measurements + rejected,
-            mh_accepted=c.mh_accepted + accepted,
-            mh_proposed=c.mh_proposed + (0 if state.pending is None else cloud.x.shape[1]),
-            prior_edge_events=c.prior_edge_events + (at_edge and not state.at_edge),
-            change_detections=c.change_detections + detected,
-        )
+        events = _Events(pending is not None, lost, retro, rejected, at_edge, detected, statistic)
+        proposed = 0 if state.pending is None else cloud.x.shape[1]
+        counters = events.counted(state.counters, (accepted, proposed), not state.at_edge)
         rain = rain_state if rain_state is not None else state.rain_state
         after = FilterState(
             cloud.x, cloud.log_weights, cloud.weights, state.theta0, rng.bit_generator.state,
             counters, True, pending, rain, moments.accel_m_s2, gated,
             test.restarted() if detected else test, detected, at_edge,
         )  # fmt: skip
-        events = _Events(pending is not None, lost, retro, rejected, at_edge, detected, statistic)
         return moments.estimate(cloud, ess, bounds, events), after
 
     def _bounds(self, cloud: _Cloud) -> tuple[tuple[float, float], bool]:
@@ -707,6 +695,27 @@ class _Events(NamedTuple):
     prior_edge: bool
     change_detected: bool
     change_statistic: float
+
+    def counted(
+        self, before: FilterCounters, moves: tuple[int, int], edge_is_new: bool
+    ) -> FilterCounters:
+        """The counters after this step.
+
+        ``moves`` are the move's accepted and proposed particles, ``edge_is_new`` whether
+        the step before was not at the prior's edge.
+        """
+        c = before
+        return FilterCounters(
+            steps=c.steps + 1,
+            resamples=c.resamples + self.resampled,
+            reinits=c.reinits + self.reinitialised,
+            retro_resets=c.retro_resets + self.retro_reset,
+            rejected_measurements=c.rejected_measurements + self.rejected,
+            mh_accepted=c.mh_accepted + moves[0],
+            mh_proposed=c.mh_proposed + moves[1],
+            prior_edge_events=c.prior_edge_events + (self.prior_edge and edge_is_new),
+            change_detections=c.change_detections + self.change_detected,
+        )
 
 
 def _change_test(
