@@ -63,13 +63,10 @@ def test_compiled_magic_formula_matches_numpy_over_the_prior_box():
     _mf_many(kappa, B, C, D, E, m, s)
     m_ref, s_ref = magic_formula_numpy(kappa, B, C, D, E)
     assert np.max(np.abs(m - m_ref)) < 1e-9
-    # The slope to 5e-8: with E near -12, phi's slope (1 - E) B - E B / (1 + (B k)^2)
-    # is the difference of two terms of order 10 B, which carries the arctangent's
-    # 1e-10 into the slope (largest here: 2.7e-8 at B 20.8, C 1.88, E -9.6, k 0.028).
-    assert np.max(np.abs(s - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 5e-8
+    assert np.max(np.abs(s - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
     m_p, s_p = mu_and_slope_particles(kappa, B, C, D, E)
     np.testing.assert_allclose(m_p, m_ref, rtol=0, atol=1e-9)
-    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 5e-8
+    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
     # The broadcasting functions (the bench's tyres) give the compiled kernel's values.
     m_b, s_b = mu_and_slope(kappa, B, C, D, E)
     np.testing.assert_array_equal(m_b, m_p)
@@ -78,7 +75,7 @@ def test_compiled_magic_formula_matches_numpy_over_the_prior_box():
     m_ref, s_ref = magic_formula_numpy(0.08, B, C, D, E)
     np.testing.assert_allclose(m_p, m_ref, atol=1e-9)
     np.testing.assert_array_equal(mu(0.08, B, C, D, E), m_p)
-    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 5e-8
+    assert np.max(np.abs(s_p - s_ref) / np.maximum(np.abs(s_ref), 1.0)) < 1e-8
 
 
 def test_broadcast_magic_formula_any_shape_factor():

@@ -63,8 +63,11 @@ Augmented state per particle (paper eq. abssystdyn):
 6. **Change test** (:func:`_change_test`): a road change the rain sensor does not see
    shows in the wheel speeds as slip the belief does not predict. Page's CUSUM over the
    normalised innovations of the axles' mean wheel speed, signed by the axle's force so
-   that less grip than believed counts up one sum and more grip the other, with drift
-   ``change_drift`` (k) and threshold ``change_threshold`` (h). For independent N(0, 1)
+   that less grip than believed counts up one sum and more grip the other, taken about
+   the innovations' own 2 s mean (the model's bias, which moves with the driving), with
+   drift ``change_drift`` (k) and threshold ``change_threshold`` (h); it runs only while
+   D is known to 10 % of itself, above 5 m/s, when the caller says so (the ECU: after
+   1 s without TVAL), and warms up for 2 s whenever it restarts. For independent N(0, 1)
    innovations, k = 0.5 and h = 12 give an average run length of about 10^6 cycles
    between false alarms on one side (Siegmund's approximation,
    :math:`(e^{2k(h + 1.166)} - 2k(h + 1.166) - 1) / (2k^2)`), about 5,000 s at the 10 ms
