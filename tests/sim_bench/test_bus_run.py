@@ -216,11 +216,12 @@ def test_realtime_mode_starts_and_stops_cleanly(tmp_path):
     assert bus["timing"] == "realtime"
     assert wall >= 1.5
     assert not any(t.name == "tval-ecu" for t in threading.enumerate())
-    # The ECU ran on its own wall clock from before the bench's first tick to after its
-    # last (1.499 s apart), and the deadlines it met or skipped follow that clock: a cycle
-    # longer than the period skips deadlines instead of stretching time, however slow the
-    # machine, and none are run twice to catch up.
-    assert 1.499 <= bus["ecu_run_s"] <= wall
+    # The ECU ran on its own wall clock from before the bench's first tick to after the
+    # start of its last (149 ticks of 10 ms later: the stop is set once that tick is
+    # done, which on a loaded machine is at once), and the deadlines it met or skipped
+    # follow that clock: a cycle longer than the period skips deadlines instead of
+    # stretching time, however slow the machine, and none are run twice to catch up.
+    assert 1.49 <= bus["ecu_run_s"] <= wall
     deadlines = bus["ecu_cycles"] + bus["ecu_missed_deadlines"]
     assert 1 <= deadlines <= bus["ecu_run_s"] / 0.010 + 1
     assert bus["ecu_cycles"] > 0

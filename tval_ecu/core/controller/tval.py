@@ -709,13 +709,14 @@ def stability_figures(
     r"""Understeer gradient and critical speed at a rear force, on the pessimistic side.
 
     Each axle's stiffness :math:`2 C_\alpha` reduced for its force with the friction
-    :math:`\mu` (eq. undsteer), for :math:`\mu` at the belief's lower bound of D, its
-    mean and its upper bound, and the smallest :math:`K_{us}` of the three (the most
-    oversteering) kept, with its :math:`v_{crit}`: a diffuse belief (after a reset) then
-    reads the critical speed of its low-grip side, not that of its mean. On a road of
-    friction :math:`\mu` the rear gives at most what the spin limit holds it at,
-    :math:`F_r = \mathrm{sign}(F)\min(|F|, s\,\mu F_{z,r})` with F = ``rear_force_n``
-    and s = :data:`SPIN_CUT`; the front reacts with :math:`F_{ref} - F_r`. (The
+    :math:`\mu` (eq. undsteer): at the belief's mean D with the rear force F =
+    ``rear_force_n`` (the paper's check), and at D's lower bound, its mean and its upper
+    bound with the rear force a road of that friction gives at most under the spin
+    limit, :math:`F_r = \mathrm{sign}(F)\min(|F|, s\,\mu F_{z,r})`, s =
+    :data:`SPIN_CUT`; the front reacts with :math:`F_{ref} - F_r`. The smallest
+    :math:`K_{us}` of the four (the most oversteering) is kept, with its
+    :math:`v_{crit}`: never less strict than the paper's check, and a diffuse belief
+    (after a reset) reads the critical speed of its low-grip side. (The
     action's own force on the low-grip road would saturate the rear, and a saturated
     rear has no lateral stiffness at any speed: the check would then forbid every probe
     of the peak, which is what TVAL learns from.)
@@ -726,9 +727,13 @@ def stability_figures(
     load_f, load_r = ref.vehicle.static_axle_loads_n
     bounds = belief.peak_mu_bounds or (belief.peak_mu_low, belief.peak_mu)
     k_us = math.inf
-    for mu in (bounds[0], belief.peak_mu, bounds[1]):
+    # (mu, the rear force's cap): the mean with the force itself (eq. undsteer as the
+    # paper takes it), then each friction with what the spin limit holds the rear at.
+    cases = ((belief.peak_mu, math.inf), *((mu, SPIN_CUT * max(mu, 0.0) * fz_r) for mu in
+             (bounds[0], belief.peak_mu, bounds[1])))  # fmt: skip
+    for mu, cap_n in cases:
         d = max(mu, 0.0)
-        rear_n = math.copysign(min(abs(rear_force_n), SPIN_CUT * d * fz_r), rear_force_n)
+        rear_n = math.copysign(min(abs(rear_force_n), cap_n), rear_force_n)
         c_f = 2.0 * reduced_cornering_stiffness_n_rad(
             c0_f, d, fz_f, ref.force_n - rear_n, tuning.pacejka_n
         )

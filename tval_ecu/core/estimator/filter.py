@@ -131,7 +131,7 @@ _TRIL = np.tril_indices(N_DIMS)
 #: The one-sided probability of D's published bounds: its 5 % and 95 % quantiles.
 BOUND_PROBABILITY = 0.05
 #: Bins of D's range in which its quantiles are found (:func:`~.smc.weighted_quantile_bounds`):
-#: 4,096 over [0.05, 1.6], 0.0004 each.
+#: 4,096 over [0.05, 1.6], 0.000378 each.
 QUANTILE_BINS = 4096
 #: The belief is at the prior's edge when more than :data:`EDGE_MASS` of its weight lies
 #: within :data:`EDGE_MARGIN` of the range from one bound of a parameter.
@@ -751,7 +751,8 @@ def _change_test(
     With :math:`e = \mathrm{clip}(z - m, \pm` :data:`CHANGE_CLIP_SD`:math:`)`, Page's two
     one-sided sums with drift k, :math:`S^+ \gets \max(0, S^+ + e - k)`,
     :math:`S^- \gets \max(0, S^- - e - k)`, held at 0 for the first :math:`\tau` of
-    cycles after the test (re)starts, while m learns the bias of the present driving.
+    cycles after the test (re)starts, while m is the plain mean of those cycles'
+    innovations (the bias of the present driving), and the exponential average after.
     The bias depends on how the car is driven, so the test restarts (a new warm-up,
     m kept) whenever the axles in it or the direction of their force change (driving to
     braking); it stops (the same restart) below :data:`CHANGE_MIN_SPEED_M_S` and while
@@ -776,7 +777,8 @@ def _change_test(
         n = len(ys)
         y_bar = sum(y for y, _ in ys) / n
         sd = math.sqrt(ys[0][1] / n + float(var[row]))
-        total += math.copysign((y_bar - float(mean[row])) / sd, mu)
+        sign = 1.0 if mu > 0.0 else -1.0
+        total += sign * (y_bar - float(mean[row])) / sd
         axles += 1
         pattern += (1 if mu > 0.0 else 2) * 3**place
     if axles == 0:
@@ -787,9 +789,10 @@ def _change_test(
     e = min(max(z - test.bias, -CHANGE_CLIP_SD), CHANGE_CLIP_SD)
     k = params.change_drift
     gain = min(dt_s / CHANGE_BIAS_TIME_S, 1.0)
-    bias = test.bias + gain * (z - test.bias)
-    if test.cycles * gain < 1.0:  # warming up: m is learning the bias
+    if test.cycles * gain < 1.0:  # warming up: m is the mean of the warm-up's innovations
+        bias = test.bias + (z - test.bias) / (test.cycles + 1)
         return ChangeTest(0.0, 0.0, bias, test.cycles + 1, pattern)
+    bias = test.bias + gain * (z - test.bias)
     plus, minus = max(0.0, test.plus + e - k), max(0.0, test.minus - e - k)
     return ChangeTest(plus, minus, bias, test.cycles, pattern)
 

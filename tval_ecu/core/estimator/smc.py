@@ -382,9 +382,11 @@ def weighted_quantile_bounds(
         \ge 1 - q\})
 
     so :math:`\underline{x} \le x_q` and :math:`\overline{x} \ge x_{1-q}` (the exact
-    weighted quantiles), each within one bin. One pass over the particles and one over
-    the bins, where a sort would cost :math:`N \log N`. ``bins`` is scratch space (its
-    contents are overwritten); ``weights`` must sum to 1.
+    weighted quantiles), each within one bin (up to the rounding of a value that lies
+    within a few ulps of a bin's edge, which the published figures' 0.001 steps
+    absorb). One pass over the particles and one over the bins, where a sort would cost
+    :math:`N \log N`. ``bins`` is scratch space (its contents are overwritten);
+    ``weights`` must sum to 1 (a shortfall moves the bounds outwards).
     """
     out = np.empty(2)
     _quantile_bounds(values, weights, (low, high, q), bins, out)
@@ -404,10 +406,12 @@ def _quantile_bounds(
     for b in range(nb):
         bins[b] = 0.0
     scale = nb / (high - low)
+    top = nb - 1.0
     for i in range(x.shape[0]):
         f = (x[i] - low) * scale
-        b = int(f) if f > 0.0 else 0
-        bins[min(b, nb - 1)] += w[i]
+        # Clamped before the conversion (values far outside, inf: the end bins; NaN: 0).
+        b = int(min(f, top)) if f > 0.0 else 0
+        bins[b] += w[i]
     width = (high - low) / nb
     lower, upper = 0, nb - 1
     found = False

@@ -162,6 +162,11 @@ def test_the_change_test_sums_the_signed_clipped_innovations_about_their_slow_me
     test = _change_test(ChangeTest(0.0, 0.0, 0.0, armed, brake), items, predicted,
                         _moments(-0.1, -0.1), params)  # fmt: skip
     assert test.plus == 0.0 and test.minus == pytest.approx(z - 0.5)
+    # Driving with the wheels slower than predicted: more grip (the other sum).
+    slower = _items(66.0 - 1.5 * sd, 66.0 - 1.5 * sd)
+    test = _change_test(ChangeTest(0.0, 0.0, 0.0, armed, drive), slower, predicted,
+                        _moments(0.1, 0.1), params)  # fmt: skip
+    assert test.plus == 0.0 and test.minus == pytest.approx(z - 0.5)
     # An outlier adds at most the clip.
     test = _change_test(ChangeTest(5.0, 0.0, 0.0, armed, drive), _items(80.0, 80.0), predicted,
                         _moments(0.1, 0.1), params)  # fmt: skip
@@ -171,13 +176,18 @@ def test_the_change_test_sums_the_signed_clipped_innovations_about_their_slow_me
                         _moments(0.1, 0.1), params)  # fmt: skip
     assert (test.plus, test.minus) == (0.0, 0.0) and test.bias == pytest.approx(z)
     # From driving to braking (or another set of axles), the test warms up again for
-    # CHANGE_BIAS_TIME_S: the sums stay at 0 while the slow mean learns the new bias.
+    # CHANGE_BIAS_TIME_S: the sums stay at 0 while the slow mean is the plain mean of
+    # the new driving's innovations (here -z, braking).
     test = ChangeTest(4.0, 0.0, 0.0, armed, drive)
     for _ in range(round(CHANGE_BIAS_TIME_S / 0.01)):
         test = _change_test(test, items, predicted, _moments(-0.1, -0.1), params)
         assert (test.plus, test.minus) == (0.0, 0.0) and test.pattern == brake
     test = _change_test(test, items, predicted, _moments(-0.1, -0.1), params)
-    assert test.minus > 0.0
+    assert (test.plus, test.minus) == (0.0, 0.0) and test.bias == pytest.approx(-z)
+    # Then a step away from that bias counts: the wheels back on the prediction.
+    on = _items(66.0, 66.0)
+    test = _change_test(test, on, predicted, _moments(-0.1, -0.1), params)
+    assert test.plus == pytest.approx(z - 0.5) and test.minus == 0.0
     # An axle below the friction floor does not enter; none: the state stays.
     test = _change_test(ChangeTest(2.0, 1.0, 0.0, armed, 1), items, predicted,
                         _moments(0.1, 0.001), params)  # fmt: skip
@@ -206,18 +216,19 @@ def test_a_fired_change_test_resets_the_belief_next_cycle_and_is_counted():
     state = FilterState(
         x, state.log_weights, state.weights, state.theta0, state.rng_state, initialised=True
     )
+    # The wheels as they turn for the warm-up (their bias, whatever the model makes of
+    # it, is learnt), then the rear ones 3 % faster: a step the slow mean has not seen.
+    warm_up = round(CHANGE_BIAS_TIME_S / 0.01)
     fired = None
-    for k in range(400):
-        meas = Measurements(None, (omega, omega, omega * 1.02, omega * 1.02))
+    for k in range(warm_up + 300):
+        rear = omega * (1.03 if k >= warm_up + 50 else 1.0)
+        meas = Measurements(None, (omega, omega, rear, rear))
         est, state = pf.step(state, meas, 300.0, 300.0, 0.01, "dry")
         if est.change_detected:
             fired = k
             break
-    assert (
-        fired is not None
-        and state.change_pending
-        and (state.change.plus, state.change.minus) == (0.0, 0.0)
-    )
+    assert fired is not None and warm_up + 50 <= fired < warm_up + 100, fired
+    assert state.change_pending and (state.change.plus, state.change.minus) == (0.0, 0.0)
     assert state.counters.change_detections == 1 and state.counters.retro_resets == 0
     est, state = pf.step(state, Measurements(None, None), 300.0, 300.0, 0.0, "dry")
     assert est.retro_reset and state.counters.retro_resets == 1 and not state.change_pending
