@@ -563,6 +563,8 @@ def _simulate(
     ts["rain_sensor"] = rain_code
     ts["rain_sensor_states"] = np.array(RAIN_SENSOR_STATES)
     ts["surface_names"] = np.array([c.surface.name for c in schedule.changes])
+    # The rain/light sensor state that goes with each surface (its silent changes).
+    ts["surface_rain_sensor"] = np.array([c.surface.rain_sensor for c in schedule.changes])
     ts["gnss_t_s"] = np.array(gnss_t)
     ts["gnss_speed_m_s"] = np.array(gnss_y)
     ts["wheel_speed_t_s"] = np.array(wheel_t)
