@@ -560,16 +560,9 @@ def _floor_to(x: float, step: float) -> float:
 def _ceil_to(x: float, step: float) -> float:
     """The smallest multiple of ``step`` at least ``x`` (non-finite ``x`` unchanged).
 
-    Exact in floating point: the result ``k step`` as computed is never below ``x``.
+    :func:`_floor_to` mirrored (negation is exact), so never below ``x`` either.
     """
-    if not math.isfinite(x):
-        return x
-    k = math.ceil(x / step)
-    if (k - 1) * step >= x:
-        k -= 1
-    elif k * step < x:
-        k += 1
-    return k * step
+    return -_floor_to(-x, step)
 
 
 def _published(
