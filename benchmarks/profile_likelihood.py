@@ -2,14 +2,14 @@
 
 Reads a bench run's ``timeseries.npz`` (``tval-bench run ... --out DIR``) and, for every
 cycle in ``[T0, T1)``, predicts the two axles' wheel speeds one cycle ahead with the
-estimator's own model (``LongitudinalModel.predict``, its quasi-static loads from the
-recorded acceleration), started from the plant's true states at the cycle's start and
-driven by the torques the plant applied over it. For each D it searches a grid of
-(B, C, E) inside the prior box (B step 0.25, C step 0.02, E step 0.1 from ``--e-min``,
--3 by default rather than the box's -12, up to ``--e-max``) for the smallest sum of squared
-errors against the plant's true (noise-free) wheel speeds, and prints it in nats of the
-filter's likelihood: each axle's mean of two wheel speeds, noise variance 0.5 (rad/s)^2
-per wheel, so 0.25 for the mean; 0 for the best D.
+estimator's wheel model (``LongitudinalModel.predict``; quasi-static loads from the
+recorded acceleration, not the estimator's body model), started from the plant's true
+states at the cycle's start and driven by the torques the plant applied over it. For
+each D it searches a grid of (B, C, E) inside the prior box (B step 0.25, C step 0.02, E
+step 0.1 from ``--e-min``, -3 by default rather than the box's -12, up to ``--e-max``)
+for the smallest sum of squared errors against the plant's true (noise-free) wheel
+speeds, and prints it in nats of the filter's likelihood: each axle's mean of two wheel
+speeds, noise variance 0.5 (rad/s)^2 per wheel, so 0.25 for the mean; 0 for the best D.
 
 A flat profile over a range of D means that no filter can learn D within that range from
 these data, whatever its particles do; a profile whose minimum is not at the truth

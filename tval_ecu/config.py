@@ -30,6 +30,7 @@ from tval_ecu.cli_args import named_value
 from tval_ecu.core.controller.tuning import TuningError, TvalTuning
 from tval_ecu.core.controller.tval import TvalPolicy
 from tval_ecu.core.estimator.filter import EstimatorParams
+from tval_ecu.core.estimator.model import MAX_SUBSTEPS
 from tval_ecu.core.step import EcuParams
 from tval_ecu.core.vehicle import VehicleConfigError, VehicleParams
 from tval_ecu.tomlfile import read_toml
@@ -72,6 +73,16 @@ def check_particles(value: object, where: str) -> int:
             f"{given} must be in {MIN_PARTICLES}..{MAX_PARTICLES} (at most 100 times the "
             "default 10000: the filter's memory and cycle time grow with it)"
         )
+    return value
+
+
+def check_substeps(value: object, where: str) -> int:
+    """A prediction sub-step count in ``1..MAX_SUBSTEPS``, else :class:`EcuConfigError`."""
+    given = named_value(where, value)
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise EcuConfigError(f"{given} must be an integer")
+    if not 1 <= value <= MAX_SUBSTEPS:
+        raise EcuConfigError(f"{given} must be in 1..{MAX_SUBSTEPS}")
     return value
 
 
@@ -353,6 +364,14 @@ SETTINGS: Final[tuple[Setting, ...]] = (
     ),
     _est("change_drift", "number", "sd", "k, the change test's CUSUM drift"),
     _est("change_threshold", "number", "", "h, the change test's CUSUM threshold"),
+    _est(
+        "substeps", "int", "", "sub-steps of the filter's prediction per cycle",
+        check=check_substeps, range_text=f"1..{MAX_SUBSTEPS}",
+    ),
+    _est(
+        "substeps_tval", "int", "", "sub-steps of the filter's prediction in a cycle after one "
+        "in which TVAL acted", check=check_substeps, range_text=f"1..{MAX_SUBSTEPS}",
+    ),
 )
 # fmt: on
 

@@ -533,7 +533,20 @@ def _run_estimator(
     front_nm, rear_nm = 0.5 * (t[0] + t[1]), 0.5 * (t[2] + t[3])
     dt_s = params.period_ns / NS_PER_S
     quiet = state.tval_quiet_cycles >= CHANGE_TEST_QUIET_NS // params.period_ns
-    return pf.step(fs, meas, front_nm, rear_nm, dt_s, _rain_state(inputs), change_test=quiet)
+    # No cycle without TVAL since the last: its action was in the torques just applied.
+    # (Approximate: the rate limit still carries some of it for a few cycles after the
+    # weight drops to 0, and a fallback replaces it; either only costs accuracy.)
+    acting = state.tval_quiet_cycles == 0
+    return pf.step(
+        fs,
+        meas,
+        front_nm,
+        rear_nm,
+        dt_s,
+        _rain_state(inputs),
+        change_test=quiet,
+        tval_acting=acting,
+    )
 
 
 def _rain_state(inputs: EcuInputs) -> str | None:

@@ -9,8 +9,12 @@ Augmented state per particle (paper eq. abssystdyn):
    fired, the parameter rows and the weights go back to their initial draws
    :math:`\Theta_0^i, w_0^i`; the vehicle states are kept.
 2. **Prediction** with the 3-DOF model (:mod:`.model`) and the torques applied over the
-   last cycle, plus Gaussian process noise on the states (the prediction model is
-   simpler than the car: no suspension, no pitch). The parameters take a random walk
+   last cycle, in ``substeps_tval`` sub-steps after a cycle in which TVAL acted (the
+   rear wheel near its tyre's peak, where one 10 ms step of the first-order method
+   errs most) and ``substeps`` otherwise, with the normal loads of the body's heave and
+   pitch (:mod:`.loads`, driven by the axles' friction of the cycle before), plus
+   Gaussian process noise on the states (the prediction model is simpler than the car:
+   one tyre for four wheels, no relaxation, no actuator lag). The parameters take a random walk
    (diffusion), :math:`\theta \mathrel{+}= \sigma\sqrt{\Delta t}\,\varepsilon\,\theta`
    for B, C and D (relative: a road's grip changes by a fraction of itself) and
    :math:`\sigma\sqrt{\Delta t}\,\varepsilon` for E, reflected at the prior box, with
@@ -96,7 +100,8 @@ import numpy.typing as npt
 
 from tval_ecu import jit
 from tval_ecu.core.estimator.belief import N_DIMS, N_STATES, PARAM_ROWS, STATE_ROWS, Belief, Row
-from tval_ecu.core.estimator.model import LongitudinalModel, PredictOutput
+from tval_ecu.core.estimator.loads import STATIC, BodyState, SuspensionModel
+from tval_ecu.core.estimator.model import MAX_SUBSTEPS, LongitudinalModel, PredictOutput
 from tval_ecu.core.estimator.smc import (
     add_log_likelihood,
     dot,
@@ -156,6 +161,9 @@ CHANGE_MAX_REL_STD = 0.1
 #: Huber-type CUSUM): a short transient the model does not follow (a torque step) adds at
 #: most this much per cycle, where a change of the road shifts every cycle's innovation.
 CHANGE_CLIP_SD = 3.0
+#: Sub-steps of the body's heave and pitch per cycle (:mod:`.loads`): 2 ms, the body
+#: modes' 1-2 Hz resolved many times over.
+BODY_SUBSTEPS = 5
 #: Time constant (s) of the slow mean of the innovations that the change test is taken
 #: about (:func:`_change_test`).
 CHANGE_BIAS_TIME_S = 2.0
@@ -179,6 +187,8 @@ class EstimatorParams:
     diffusion_per_sqrt_s: float = 0.005
     change_drift: float = 0.5
     change_threshold: float = 12.0
+    substeps: int = 1
+    substeps_tval: int = 1
 
     def __post_init__(self) -> None:
         if self.n_particles < 10:
@@ -194,6 +204,12 @@ class EstimatorParams:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} = {value} must be > 0")
+        for name in ("substeps", "substeps_tval"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int):
+                raise ValueError(f"{name} = {value!r} must be an integer")
+            if not 1 <= value <= MAX_SUBSTEPS:
+                raise ValueError(f"{name} = {value} must be in 1..{MAX_SUBSTEPS}")
         for name in ("process_sd_v_m_s", "process_sd_omega_rad_s", "diffusion_per_sqrt_s"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -309,8 +325,10 @@ class FilterState:
     """The previous step's move of its resampled cloud (module docstring, step 4)."""
     rain_state: str | None = None
     """The rain/light sensor's surface state at the last step that had one."""
-    accel_m_s2: float = 0.0
-    """The estimated acceleration of the last step (its loads are this step's)."""
+    body: BodyState = STATIC
+    """The car's heave and pitch at this step's start (:mod:`.loads`): its loads."""
+    axle_mu: tuple[float, float] = (0.0, 0.0)
+    """The friction the axles used over the last step (front, rear): the jacking forces."""
     gated_steps: int = 0
     """Steps in a row in which every fresh measurement was gated out."""
     change: ChangeTest = _NEW_TEST
@@ -363,6 +381,7 @@ class ParticleFilter:
     def __init__(self, model: LongitudinalModel, params: EstimatorParams) -> None:
         self.model = model
         self.params = params
+        self.suspension = SuspensionModel(model.vehicle)
         self.bandwidth = kernel_bandwidth(params.n_particles, N_DIMS)
         self._process_sd = np.array(
             [params.process_sd_v_m_s, params.process_sd_omega_rad_s, params.process_sd_omega_rad_s]
@@ -492,6 +511,7 @@ class ParticleFilter:
         dt_s: float,
         rain_state: str | None,
         change_test: bool = True,
+        tval_acting: bool = False,
     ) -> tuple[Estimate, FilterState]:
         """One cycle (module docstring) from ``state``, which is not written.
 
@@ -509,6 +529,10 @@ class ParticleFilter:
             The rain/light sensor's surface state (None: not available).
         change_test
             Whether the change test runs this cycle (step 6); off, its sums restart.
+        tval_acting
+            Whether TVAL's action was in the torques of the last cycle: the prediction
+            then takes ``substeps_tval`` sub-steps (the wheels near the tyre's peak),
+            else ``substeps`` (step 2).
 
         Returns
         -------
@@ -524,9 +548,11 @@ class ParticleFilter:
         retro = rain_change or state.change_pending
         if retro:
             self._reset(cloud, state.theta0)
-        fz_f, fz_r = self.model.wheel_loads_n(state.accel_m_s2)
+        axle_f, axle_r = self.suspension.axle_loads_n(state.body, *state.axle_mu)
+        fz_f, fz_r = 0.5 * axle_f, 0.5 * axle_r
         torques = (torque_front_nm, torque_rear_nm)
-        pred = self._predict(cloud.x, torques, (fz_f, fz_r), dt_s, rng)
+        substeps = self.params.substeps_tval if tval_acting else self.params.substeps
+        pred = self._predict(cloud.x, torques, (fz_f, fz_r), (dt_s, substeps), rng)
         items, rejected, predicted = self._gate(meas, cloud)
         target = _quadratic_target(items)
         ll = log_likelihood(cloud.x, *target, _FINITE_LOW, _FINITE_HIGH)  # -inf: not finite
@@ -552,9 +578,11 @@ class ParticleFilter:
         proposed = 0 if state.pending is None else cloud.x.shape[1]
         counters = events.counted(state.counters, (accepted, proposed), not state.at_edge)
         rain = rain_state if rain_state is not None else state.rain_state
+        axle_mu = (moments.mu_front, moments.mu_rear)
+        body = self.suspension.advance(state.body, *axle_mu, dt_s, BODY_SUBSTEPS)
         after = FilterState(
             cloud.x, cloud.log_weights, cloud.weights, state.theta0, rng.bit_generator.state,
-            counters, True, pending, rain, moments.accel_m_s2, gated,
+            counters, True, pending, rain, body, axle_mu, gated,
             test.restarted() if detected else test, detected, at_edge,
         )  # fmt: skip
         return moments.estimate(cloud, ess, bounds, events), after
@@ -590,11 +618,15 @@ class ParticleFilter:
         x: FloatArray,
         torques_nm: tuple[float, float],
         loads_n: tuple[float, float],
-        dt_s: float,
+        interval: tuple[float, int],
         rng: np.random.Generator,
     ) -> PredictOutput:
-        """Prediction (module docstring, step 2) in place, with the states' process noise."""
-        pred = self.model.predict(x, *torques_nm, *loads_n, dt_s, self._pred)
+        """Prediction (module docstring, step 2) in place, with the states' process noise.
+
+        ``interval`` is the cycle's (dt_s, sub-steps).
+        """
+        dt_s, substeps = interval
+        pred = self.model.predict(x, *torques_nm, *loads_n, dt_s, self._pred, substeps)
         p = self.params
         if p.process_sd_v_m_s > 0.0 or p.process_sd_omega_rad_s > 0.0:
             eps = standard_normal(rng, self._normals[STATE_ROWS])

@@ -57,6 +57,8 @@ FloatArray = npt.NDArray[np.float64]
 
 #: Slip below which the chord mu / kappa is taken as its limit B C D.
 _SMALL_SLIP = 1e-9
+#: The most sub-steps one prediction may take.
+MAX_SUBSTEPS = 50
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,19 +141,24 @@ class LongitudinalModel:
         fz_rear_n: float,
         dt_s: float,
         out: PredictOutput | None = None,
+        substeps: int = 1,
     ) -> PredictOutput:
-        """Advance the states of ``particles`` (7, N) in place by one step of ``dt_s``.
+        """Advance the states of ``particles`` (7, N) in place over ``dt_s``.
 
         Rows 0..2 are v, omega_f, omega_r (changed); rows 3..6 are B, C, D, E (read);
         ``particles`` must be C-contiguous, float64 (the estimator) or float32; the step is
-        computed in that type (:func:`step_1`). Returns the friction each particle used
-        over the step and its body acceleration, in ``out`` where given (preallocated
-        (N,) buffers of the same type), else in new arrays. (The DCEE's candidates, one
-        rear torque each, are rolled out in float32 by their own kernel over the same
-        :func:`step_1`, :mod:`tval_ecu.core.controller.dcee`.)
+        computed in that type (:func:`step_1`), as ``substeps`` equal steps of
+        ``dt_s / substeps`` with the torques and loads held. Returns the friction each
+        particle used over the interval and its body acceleration (the means over the
+        sub-steps of their values at each sub-step's start), in ``out`` where given
+        (preallocated (N,) buffers of the same type), else in new arrays. (The DCEE's
+        candidates, one rear torque each, are rolled out in float32 by their own kernel
+        over the same :func:`step_1`, :mod:`tval_ecu.core.controller.dcee`.)
         """
         if not particles.flags.c_contiguous or particles.shape[0] != 7:
             raise ValueError("particles must be a C-contiguous (7, N) array")
+        if not 1 <= substeps <= MAX_SUBSTEPS:
+            raise ValueError(f"substeps = {substeps} must be in 1..{MAX_SUBSTEPS}")
         c = jit.real_of(particles.dtype)
         real = particles.dtype.type
         n = particles.shape[1]
@@ -159,10 +166,11 @@ class LongitudinalModel:
             out = PredictOutput(*(np.empty(n, dtype=particles.dtype) for _ in range(3)))
         inputs = (
             real(torque_front_nm), real(torque_rear_nm), real(fz_front_n), real(fz_rear_n),
-            real(dt_s),
+            real(dt_s / substeps),
         )  # fmt: skip
         outputs = (out.mu_front, out.mu_rear, out.accel_m_s2)
-        _predict_kernel(particles, inputs, self.step_constants(particles.dtype), outputs, c)
+        k = self.step_constants(particles.dtype)
+        _predict_kernel(particles, inputs, k, outputs, (substeps, real(1.0 / substeps)), c)
         return out
 
 
@@ -349,15 +357,32 @@ def _predict_kernel(
     inputs: tuple[float, float, float, float, float],
     k: StepConstants,
     out: tuple[FloatArray, FloatArray, FloatArray],
+    substeps: tuple[int, float],
     c: jit.Real,
 ) -> None:
-    """One linearly implicit step of every particle (:func:`step_1`), in place.
+    """``substeps[0]`` linearly implicit steps of every particle (:func:`step_1`), in place.
 
-    ``inputs`` as :func:`step_1` takes them; ``out`` receives each particle's front and
-    rear friction and body acceleration.
+    ``inputs`` as :func:`step_1` takes them (h the sub-step); ``out`` receives each
+    particle's front and rear friction and body acceleration, averaged over the
+    sub-steps (``substeps[1]`` is 1 / ``substeps[0]``).
     """
     mu_f_out, mu_r_out, accel_out = out
+    n_sub, inv_n = substeps
+    # Sub-steps outside the particle loop: the particle loop is the one that vectorises.
     for i in range(x.shape[1]):
         x[0, i], x[1, i], x[2, i], mu_f_out[i], mu_r_out[i], accel_out[i] = step_1(
             (x[0, i], x[1, i], x[2, i]), (x[3, i], x[4, i], x[5, i], x[6, i]), inputs, k, c
         )
+    for _ in range(n_sub - 1):
+        for i in range(x.shape[1]):
+            x[0, i], x[1, i], x[2, i], mu_f, mu_r, accel = step_1(
+                (x[0, i], x[1, i], x[2, i]), (x[3, i], x[4, i], x[5, i], x[6, i]), inputs, k, c
+            )
+            mu_f_out[i] += mu_f
+            mu_r_out[i] += mu_r
+            accel_out[i] += accel
+    if n_sub > 1:
+        for i in range(x.shape[1]):
+            mu_f_out[i] *= inv_n
+            mu_r_out[i] *= inv_n
+            accel_out[i] *= inv_n
