@@ -14,10 +14,11 @@ integrated autocorrelation time (cycles), over the moving cycles (v > 5 m/s) and
 those in which TVAL acted (blend weight > 0):
 
 - ``1 step, quasi-static``: one 10 ms step, the loads the steady state of the true
-  acceleration of the previous cycle (the model before sub-steps and dynamic loads);
+  acceleration of the previous cycle;
+- ``1 step, body model``: the loads of :mod:`tval_ecu.core.estimator.loads`, driven
+  along the run by the friction the prediction used (the estimator's default);
 - ``N sub-steps, quasi-static``;
-- ``N sub-steps, body model``: the loads of :mod:`tval_ecu.core.estimator.loads`, driven
-  along the run by the friction the prediction used (what the estimator does);
+- ``N sub-steps, body model``: the same in N sub-steps (``[estimator] substeps_tval``);
 - ``N sub-steps, true loads``: the plant's loads, the mean of the cycle's two ends.
 
 Run: ``.venv/bin/python benchmarks/model_residual.py DIR [--substeps 5]``.
@@ -117,7 +118,9 @@ def main() -> None:
 
     body = [STATIC]
 
-    def body_model(_k: int, mu: tuple[float, float]) -> tuple[float, float]:
+    def body_model(k: int, mu: tuple[float, float]) -> tuple[float, float]:
+        if k == 0:
+            body[0] = STATIC
         # The previous cycle's friction moves the body, whose loads carry this cycle.
         body[0] = suspension.advance(body[0], *mu, dt_s, BODY_SUBSTEPS)
         n_f, n_r = suspension.axle_loads_n(body[0], *mu)
@@ -128,6 +131,7 @@ def main() -> None:
     tval = moving & (np.nan_to_num(run.get("ecu_blend_weight", np.zeros(speed.size + 1)))[1:] > 0)
     variants: list[tuple[str, Loads, int]] = [
         ("1 step, quasi-static", quasi_static, 1),
+        ("1 step, body model", body_model, 1),
         (f"{args.substeps} sub-steps, quasi-static", quasi_static, args.substeps),
         (f"{args.substeps} sub-steps, body model", body_model, args.substeps),
         (f"{args.substeps} sub-steps, true loads", true_loads, args.substeps),

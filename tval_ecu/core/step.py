@@ -712,7 +712,8 @@ def _controller(
         # The belief the TVAL action was built on is gone: drop the action (at the
         # motor's rate) and start the DCEE again from the driver's torques.
         tval_state = TvalState(rear_nm=target[2])
-    fz_f, fz_r = model.wheel_loads_n(est.accel_m_s2)
+    # The loads the filter's next prediction takes (its body model's).
+    fz_f, fz_r = est.next_fz_n
     tval_input = TvalInput(
         demand=Demand(drv.accel_request_m_s2, target, fz_f, fz_r),
         rear=RearFeedback(

@@ -246,6 +246,8 @@ class Estimate:
     """D's 95 % quantile (rounded up; the prior's highest D at the prior's edge)."""
     fz_front_n: float
     fz_rear_n: float
+    next_fz_n: tuple[float, float]
+    """The wheel loads (front, rear; N per wheel) the next cycle's prediction takes."""
     fmax_rear_mean_n: float
     fmax_rear_var_n2: float
     accel_m_s2: float
@@ -580,12 +582,14 @@ class ParticleFilter:
         rain = rain_state if rain_state is not None else state.rain_state
         axle_mu = (moments.mu_front, moments.mu_rear)
         body = self.suspension.advance(state.body, *axle_mu, dt_s, BODY_SUBSTEPS)
+        next_f, next_r = self.suspension.axle_loads_n(body, *axle_mu)
+        next_fz = (0.5 * next_f, 0.5 * next_r)
         after = FilterState(
             cloud.x, cloud.log_weights, cloud.weights, state.theta0, rng.bit_generator.state,
             counters, True, pending, rain, body, axle_mu, gated,
             test.restarted() if detected else test, detected, at_edge,
         )  # fmt: skip
-        return moments.estimate(cloud, ess, bounds, events), after
+        return moments.estimate(cloud, ess, (bounds, next_fz), events), after
 
     def _bounds(self, cloud: _Cloud) -> tuple[tuple[float, float], bool]:
         """D's published bounds and whether the belief is at the prior's edge (step 5)."""
@@ -689,9 +693,17 @@ class _Moments:
         return cls(mean, var, mu_front, mu_rear, accel, fz_f, fz_r)
 
     def estimate(
-        self, cloud: _Cloud, ess: float, bounds: tuple[float, float], events: _Events
+        self,
+        cloud: _Cloud,
+        ess: float,
+        ahead: tuple[tuple[float, float], tuple[float, float]],
+        events: _Events,
     ) -> Estimate:
-        """The :class:`Estimate` (paper eq. exp), with the cloud after any resampling."""
+        """The :class:`Estimate` (paper eq. exp), with the cloud after any resampling.
+
+        ``ahead`` is D's bounds and the next cycle's wheel loads.
+        """
+        bounds, next_fz = ahead
         d_mean, d_var = float(self.mean[Row.D]), float(self.var[Row.D])
         fz_r = self.fz_rear_n
         return Estimate(
@@ -706,6 +718,7 @@ class _Moments:
             peak_mu_p95=bounds[1],
             fz_front_n=self.fz_front_n,
             fz_rear_n=fz_r,
+            next_fz_n=next_fz,
             fmax_rear_mean_n=d_mean * fz_r,
             fmax_rear_var_n2=d_var * fz_r * fz_r,
             accel_m_s2=self.accel_m_s2,
