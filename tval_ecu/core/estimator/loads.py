@@ -4,11 +4,12 @@ The wheel model (:mod:`.model`) needs each axle's normal load. Its steady-state 
 the textbook one, :math:`N_f = (m g b - h \sum F_x) / l`, but the body reaches it through
 its suspension: after a torque step the load transfer lags by the pitch mode's period
 (about 0.6 s for the default car, damped), and overshoots. A load taken as the steady
-state of the estimated acceleration is wrong by up to the whole transfer for a few
-tenths of a second after every change of torque, which the wheel model, seeing less or
-more force than the tyre makes, turns into a slip residual and the filter into a biased
-D. The loads are therefore those of the vehicle file's heave-and-pitch model, driven by
-the axles' estimated longitudinal forces:
+state of the estimated acceleration is wrong by several per cent for a few tenths of a
+second after every change of torque (4.8 % of the rear load after a 600 N m step of the
+rear drive torque at 15 m/s on the default car), which the wheel model, seeing less or
+more force than the tyre makes, turns into a wheel-speed residual with a mean
+(``benchmarks/model_residual.py``). The loads are therefore those of the vehicle
+file's heave-and-pitch model, driven by the axles' estimated longitudinal forces:
 
 .. math::
 

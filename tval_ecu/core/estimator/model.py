@@ -16,10 +16,10 @@ F_l) and with the two known resistances of the vehicle file added (aerodynamic d
 has; without them the filter would have to explain them as tyre force. u_j is the mean
 torque of the axle's two wheels, as commanded by the ECU in the previous cycle.
 
-Normal loads are known a priori (paper): static plus longitudinal load transfer from the
-estimated acceleration :math:`\hat a` of the previous step (the weighted mean of the
-particles' body accelerations),
-:math:`F_{z,f} = m (g b - \hat a h) / (2l)`, :math:`F_{z,r} = m (g a + \hat a h) / (2l)`.
+Normal loads are known a priori (paper): the filter takes those of the body's heave and
+pitch (:mod:`.loads`) and holds them over the step. :meth:`LongitudinalModel.wheel_loads_n`
+gives their steady state for an acceleration :math:`a`,
+:math:`F_{z,f} = m (g b - a h) / (2l)`, :math:`F_{z,r} = m (g a_f + a h) / (2l)`.
 
 Step: the paper's forward Euler is unstable at the ECU's 10 ms period (the wheel's time
 constant :math:`I_w v / (R^2 F_z \mu')` is about 2.5 ms at 20 m/s on dry road, 60 us at
