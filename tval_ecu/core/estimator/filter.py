@@ -250,7 +250,6 @@ class Estimate:
     """The wheel loads (front, rear; N per wheel) the next cycle's prediction takes."""
     fmax_rear_mean_n: float
     fmax_rear_var_n2: float
-    accel_m_s2: float
     ess: float
     resampled: bool
     reinitialised: bool
@@ -678,19 +677,17 @@ class _Moments:
     var: FloatArray
     mu_front: float
     mu_rear: float
-    accel_m_s2: float
     fz_front_n: float
     fz_rear_n: float
 
     @classmethod
     def of(cls, cloud: _Cloud, pred: PredictOutput, fz_f: float, fz_r: float) -> _Moments:
-        """The friction and acceleration over this cycle's prediction, and the moments."""
+        """The friction over this cycle's prediction, and the moments."""
         w = cloud.weights
         mu_front = dot(pred.mu_front, w)
         mu_rear = dot(pred.mu_rear, w)
-        accel = dot(pred.accel_m_s2, w)
         mean, var = weighted_mean_var(cloud.x, w)
-        return cls(mean, var, mu_front, mu_rear, accel, fz_f, fz_r)
+        return cls(mean, var, mu_front, mu_rear, fz_f, fz_r)
 
     def estimate(
         self,
@@ -721,7 +718,6 @@ class _Moments:
             next_fz_n=next_fz,
             fmax_rear_mean_n=d_mean * fz_r,
             fmax_rear_var_n2=d_var * fz_r * fz_r,
-            accel_m_s2=self.accel_m_s2,
             ess=ess,
             resampled=events.resampled,
             reinitialised=events.reinitialised,

@@ -72,17 +72,21 @@ class SuspensionModel:
         ``mu_front`` and ``mu_rear`` are the friction the axles use (signed: driving
         positive), which sets the jacking forces.
         """
+        return self._loads(*body, self._jacking(mu_front, mu_rear))
+
+    def _jacking(self, mu_front: float, mu_rear: float) -> tuple[float, float]:
+        """The denominators 1 + tan(beta_f) mu_f and 1 - tan(beta_r) mu_r of the loads."""
+        # They stay positive for |mu| < l / (p h), far beyond any tyre's.
+        return max(1.0 + self._tan_f * mu_front, 1e-3), max(1.0 - self._tan_r * mu_rear, 1e-3)
+
+    def _loads(
+        self, z: float, z_dot: float, theta: float, theta_dot: float, jacking: tuple[float, float]
+    ) -> tuple[float, float]:
+        """:meth:`axle_loads_n` of the body's four states, the jacking's denominators given."""
         a, b = self._a, self._b
-        cf = -body.heave_m + a * body.pitch_rad
-        cr = -body.heave_m - b * body.pitch_rad
-        cf_dot = -body.heave_rate_m_s + a * body.pitch_rate_rad_s
-        cr_dot = -body.heave_rate_m_s - b * body.pitch_rate_rad_s
-        s_f = self._nf0 + self._kf * cf + self._df * cf_dot
-        s_r = self._nr0 + self._kr * cr + self._dr * cr_dot
-        # The denominators stay positive for |mu| < l / (p h), far beyond any tyre's.
-        n_f = s_f / max(1.0 + self._tan_f * mu_front, 1e-3)
-        n_r = s_r / max(1.0 - self._tan_r * mu_rear, 1e-3)
-        return max(n_f, 0.0), max(n_r, 0.0)
+        s_f = self._nf0 + self._kf * (-z + a * theta) + self._df * (-z_dot + a * theta_dot)
+        s_r = self._nr0 + self._kr * (-z - b * theta) + self._dr * (-z_dot - b * theta_dot)
+        return max(s_f / jacking[0], 0.0), max(s_r / jacking[1], 0.0)
 
     def advance(
         self, body: BodyState, mu_front: float, mu_rear: float, dt_s: float, substeps: int
@@ -98,8 +102,9 @@ class SuspensionModel:
         h = dt_s / substeps
         z, z_dot, theta, theta_dot = body
         weight = self._m * GRAVITY_M_S2
+        jacking = self._jacking(mu_front, mu_rear)
         for _ in range(substeps):
-            n_f, n_r = self.axle_loads_n(BodyState(z, z_dot, theta, theta_dot), mu_front, mu_rear)
+            n_f, n_r = self._loads(z, z_dot, theta, theta_dot, jacking)
             fx = mu_front * n_f + mu_rear * n_r
             z_dot += h * (n_f + n_r - weight) / self._m
             theta_dot += h * (-self._h * fx - self._a * n_f + self._b * n_r) / self._iyy

@@ -138,7 +138,7 @@ def test_the_estimate_publishes_the_bounds_and_flags_a_belief_at_the_prior_edge(
 def _moments(mu_front, mu_rear, d=0.8, d_sd=0.01):
     mean = np.array([20.0, 66.0, 66.0, 10.0, 1.6, d, 0.3])
     var = np.array([0.01, 0.01, 0.01, 1.0, 0.01, d_sd**2, 0.01])
-    return _Moments(mean, var, mu_front, mu_rear, 0.0, 4000.0, 4000.0)
+    return _Moments(mean, var, mu_front, mu_rear, 4000.0, 4000.0)
 
 
 def _items(front, rear, r=0.5):
